@@ -1,0 +1,241 @@
+"""The seam between PettingZoo and SB3: one ``ParallelEnv`` as one ``gymnasium.Env``.
+
+Observations are a ``spaces.Dict`` keyed by agent name in ``possible_agents`` order, the action one flat
+float32 Box (each agent's vector concatenated in that order), the reward the mean of the agents' rewards.
+Per-agent rewards travel in ``info["agent_rewards"]``, so every agent's critic can learn from its own.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from sb3_marl.common.agents import BOX, ONEHOT, AgentSpec, agent_spec_from_parallel_env, onehot_indices
+
+EnvSource = str | ParallelEnv | Callable[[], ParallelEnv]
+
+
+class MultiAgentEnv(gym.Env):
+    """A PettingZoo ``ParallelEnv`` as a single-agent gymnasium env for SB3.
+
+    :param env: the parallel environment (its agents must all stay until the episode ends)
+    """
+
+    def __init__(self, env: ParallelEnv) -> None:
+        super().__init__()
+        self.parallel_env = env
+        self.agent_spec: AgentSpec = agent_spec_from_parallel_env(env)
+        spec = self.agent_spec
+        # An OrderedDict keeps possible_agents order (a plain dict would be sorted by gymnasium).
+        self.observation_space = spaces.Dict(
+            OrderedDict(
+                (name, spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32))
+                for name, dim in zip(spec.names, spec.obs_dims)
+            )
+        )
+        low = np.concatenate(
+            [np.zeros(d) if lo is None else np.asarray(lo) for d, lo in zip(spec.action_dims, spec.action_low)]
+        )
+        high = np.concatenate(
+            [np.ones(d) if hi is None else np.asarray(hi) for d, hi in zip(spec.action_dims, spec.action_high)]
+        )
+        self.action_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self._slices = spec.action_slices()
+        self._env_spaces = {name: env.action_space(name) for name in spec.names}
+        self.render_mode = getattr(env, "render_mode", None)
+        self.metadata = dict(getattr(env, "metadata", {}))
+        self._episode_returns = np.zeros(spec.n_agents)
+        self._last_obs: OrderedDict[str, np.ndarray] | None = None
+
+    # -- conversions ---------------------------------------------------------------------------------
+    def to_env_actions(self, joint_action: np.ndarray) -> dict[str, Any]:
+        """The ``{agent: action}`` dict the ParallelEnv takes for a flat joint action.
+
+        Soft vectors stay soft (float32); one-hot agents get the index (Discrete) or indices (MultiDiscrete).
+        """
+        joint_action = np.asarray(joint_action, dtype=np.float32).reshape(-1)
+        if joint_action.shape[0] != self.agent_spec.joint_action_dim:
+            raise ValueError(
+                f"joint action has size {joint_action.shape[0]}, expected {self.agent_spec.joint_action_dim}"
+            )
+        actions: dict[str, Any] = {}
+        for name, sl, kind, split in zip(
+            self.agent_spec.names, self._slices, self.agent_spec.action_kinds, self.agent_spec.action_splits
+        ):
+            vector = joint_action[sl]
+            if kind == ONEHOT:
+                indices = onehot_indices(vector, split)
+                space = self._env_spaces[name]
+                actions[name] = int(indices[0]) if isinstance(space, spaces.Discrete) else indices
+            elif kind == BOX:
+                space = self._env_spaces[name]
+                actions[name] = np.clip(vector, space.low, space.high).astype(space.dtype)
+            else:
+                actions[name] = vector
+        return actions
+
+    def from_env_actions(self, actions: dict[str, Any]) -> np.ndarray:
+        """The flat joint action for ``{agent: action}`` (indices of one-hot agents become one-hot vectors)."""
+        parts = {}
+        for name, kind, split in zip(self.agent_spec.names, self.agent_spec.action_kinds, self.agent_spec.action_splits):
+            if name not in actions:
+                raise ValueError(f"no action for agent {name!r}; agents: {list(self.agent_spec.names)}")
+            value = actions[name]
+            if kind == ONEHOT:
+                indices = np.atleast_1d(np.asarray(value, dtype=np.int64))
+                vector = np.zeros(sum(split), dtype=np.float32)
+                offsets = np.concatenate([[0], np.cumsum(split)[:-1]])
+                vector[offsets + indices] = 1.0
+                parts[name] = vector
+            else:
+                parts[name] = np.asarray(value, dtype=np.float32)
+        return self.agent_spec.join_actions(parts)
+
+    def _to_obs(self, observations: dict[str, np.ndarray]) -> OrderedDict[str, np.ndarray]:
+        return OrderedDict(
+            (name, np.asarray(observations[name], dtype=np.float32).reshape(-1)) for name in self.agent_spec.names
+        )
+
+    # -- gymnasium API -------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        observations, _ = self.parallel_env.reset(seed=seed, options=options)
+        self._episode_returns[:] = 0.0
+        self._last_obs = self._to_obs(observations)
+        return self._last_obs, {}
+
+    def step(self, action: np.ndarray):
+        names = self.agent_spec.names
+        observations, rewards, terminations, truncations, infos = self.parallel_env.step(self.to_env_actions(action))
+        if any(name not in rewards for name in names):
+            raise ValueError(
+                f"agents {[n for n in names if n not in rewards]} left the episode before it ended; "
+                "MultiAgentEnv needs every agent at every step: wrap the ParallelEnv with "
+                "supersuit.black_death_v3 first"
+            )
+        agent_rewards = np.array([float(rewards[name]) for name in names])
+        self._episode_returns += agent_rewards
+        terminated = bool(any(terminations[name] for name in names))
+        truncated = bool(any(truncations[name] for name in names)) and not terminated
+        if (terminated or truncated) is False:
+            agents_left = getattr(self.parallel_env, "agents", None)
+            if agents_left is not None and len(agents_left) < len(names):
+                raise ValueError(
+                    f"agents {[n for n in names if n not in agents_left]} left the episode before it ended; "
+                    "MultiAgentEnv needs every agent at every step: wrap the ParallelEnv with "
+                    "supersuit.black_death_v3 first"
+                )
+        missing_obs = [name for name in names if name not in observations]
+        if missing_obs:
+            # Finished episodes of some envs return no observation; keep the last one.
+            observations = {**self._last_obs, **observations}
+        obs = self._to_obs(observations)
+        self._last_obs = obs
+        info: dict[str, Any] = {"agent_rewards": agent_rewards}
+        if terminated or truncated:
+            successes = [infos.get(name, {}).get("is_success") for name in names]
+            if any(s is not None for s in successes):
+                info["is_success"] = bool(any(bool(s) for s in successes if s is not None))
+            info["agent_returns"] = self._episode_returns.copy()
+        return obs, float(agent_rewards.mean()), terminated, truncated, info
+
+    def render(self):
+        return self.parallel_env.render()
+
+    def close(self) -> None:
+        self.parallel_env.close()
+
+
+def _make_parallel(source: EnvSource, env_kwargs: dict[str, Any]) -> ParallelEnv:
+    from sb3_marl.envs.registry import make_parallel_env
+
+    if isinstance(source, str):
+        return make_parallel_env(source, **env_kwargs)
+    if isinstance(source, ParallelEnv):
+        return source
+    if callable(source):
+        env = source(**env_kwargs)
+        if not isinstance(env, ParallelEnv):
+            raise TypeError(f"the env factory returned {type(env).__name__}, expected a PettingZoo ParallelEnv")
+        return env
+    raise TypeError(
+        f"cannot build an environment from {type(source).__name__}; give a task name, a PettingZoo ParallelEnv "
+        "or a function returning one"
+    )
+
+
+def make_vec_env(
+    task_or_env: EnvSource,
+    n_envs: int = 1,
+    seed: int | None = None,
+    vec_env_cls: type[VecEnv] = DummyVecEnv,
+    monitor_dir: str | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+    **env_kwargs: Any,
+) -> VecEnv:
+    """An SB3 VecEnv of ``n_envs`` copies of a task, each ``Monitor(MultiAgentEnv(parallel_env))``.
+
+    The Monitor's episode return is the mean-agent return; ``is_success`` is recorded at episode end.
+
+    :param task_or_env: a task name, a function returning a ParallelEnv, or one ParallelEnv (``n_envs=1``)
+    :param n_envs: number of copies
+    :param seed: copy ``k`` is seeded with ``seed + k`` at its first reset
+    :param vec_env_cls: ``DummyVecEnv`` or ``SubprocVecEnv``
+    :param monitor_dir: where Monitor writes its CSV files (none when ``None``)
+    :param vec_env_kwargs: passed to ``vec_env_cls``
+    :param env_kwargs: passed to the task (``max_cycles``, ``render_mode``, ...)
+    """
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+    if isinstance(task_or_env, ParallelEnv) and n_envs > 1:
+        raise ValueError(
+            "one ParallelEnv instance cannot be copied into n_envs > 1 environments; pass a task name or a "
+            "function that returns a new ParallelEnv"
+        )
+    if isinstance(task_or_env, str):
+        # Fail here, with the registry's message, rather than inside a subprocess.
+        _make_parallel(task_or_env, env_kwargs).close()
+
+    def make_one(rank: int) -> Callable[[], gym.Env]:
+        def _init() -> gym.Env:
+            env = MultiAgentEnv(_make_parallel(task_or_env, env_kwargs))
+            filename = None
+            if monitor_dir is not None:
+                import os
+
+                os.makedirs(monitor_dir, exist_ok=True)
+                filename = os.path.join(monitor_dir, str(rank))
+            return Monitor(env, filename=filename, info_keywords=_monitor_keywords(env))
+
+        return _init
+
+    vec_env = vec_env_cls([make_one(rank) for rank in range(n_envs)], **(vec_env_kwargs or {}))
+    if seed is not None:
+        vec_env.seed(seed)
+        vec_env.action_space.seed(seed)
+    return vec_env
+
+
+def _monitor_keywords(env: MultiAgentEnv) -> tuple[str, ...]:
+    """Monitor columns: success where the task reports it."""
+    unwrapped = getattr(env.parallel_env, "unwrapped", env.parallel_env)
+    return ("is_success",) if hasattr(getattr(unwrapped, "scenario", None), "is_success") else ()
+
+
+def get_agent_spec(env: gym.Env | VecEnv) -> AgentSpec:
+    """The agent spec of a (vectorized, wrapped) :class:`MultiAgentEnv`."""
+    if isinstance(env, VecEnv):
+        specs = env.get_attr("agent_spec", indices=[0])
+        return specs[0]
+    spec = getattr(env.unwrapped, "agent_spec", None)
+    if spec is None:
+        raise ValueError(f"{env} is not a MultiAgentEnv (no agent_spec)")
+    return spec
