@@ -1,2 +1,6 @@
-"""sb3_marl: MADDPG and Rec-MADDPG for Stable-Baselines3."""
+"""sb3_marl: multi-agent off-policy RL (MADDPG, Rec-MADDPG) for Stable-Baselines3."""
+
+from sb3_marl.maddpg import MADDPG
+
 __version__ = "0.1.0"
+__all__ = ["MADDPG", "__version__"]

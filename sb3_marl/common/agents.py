@@ -119,7 +119,9 @@ class AgentSpec:
             obs_dims=tuple(int(d) for d in data["obs_dims"]),
             action_splits=tuple(tuple(int(x) for x in s) for s in data["action_splits"]),
             action_kinds=tuple(data["action_kinds"]),
-            action_low=tuple(None if lo is None else tuple(lo) for lo in data.get("action_low", [None] * len(data["names"]))),
+            action_low=tuple(
+                None if lo is None else tuple(lo) for lo in data.get("action_low", [None] * len(data["names"]))
+            ),
             action_high=tuple(
                 None if hi is None else tuple(hi) for hi in data.get("action_high", [None] * len(data["names"]))
             ),

@@ -85,7 +85,9 @@ class MultiAgentEnv(gym.Env):
     def from_env_actions(self, actions: dict[str, Any]) -> np.ndarray:
         """The flat joint action for ``{agent: action}`` (indices of one-hot agents become one-hot vectors)."""
         parts = {}
-        for name, kind, split in zip(self.agent_spec.names, self.agent_spec.action_kinds, self.agent_spec.action_splits):
+        for name, kind, split in zip(
+            self.agent_spec.names, self.agent_spec.action_kinds, self.agent_spec.action_splits
+        ):
             if name not in actions:
                 raise ValueError(f"no action for agent {name!r}; agents: {list(self.agent_spec.names)}")
             value = actions[name]
@@ -118,6 +120,14 @@ class MultiAgentEnv(gym.Env):
         if any(name not in rewards for name in names):
             raise ValueError(
                 f"agents {[n for n in names if n not in rewards]} left the episode before it ended; "
+                "MultiAgentEnv needs every agent at every step: wrap the ParallelEnv with "
+                "supersuit.black_death_v3 first"
+            )
+        finished = [bool(terminations[name] or truncations[name]) for name in names]
+        if any(finished) and not all(finished):
+            # Some agents are done while the others go on: the PettingZoo way for agents to leave early.
+            raise ValueError(
+                f"agents {[n for n, f in zip(names, finished) if f]} left the episode before it ended; "
                 "MultiAgentEnv needs every agent at every step: wrap the ParallelEnv with "
                 "supersuit.black_death_v3 first"
             )

@@ -99,9 +99,7 @@ class SpreadTask(SpreadScenario):
 
     def is_success(self, world: World) -> bool:
         agent_size = world.agents[0].size
-        return all(
-            d < agent_size + lm.size for d, lm in zip(self._min_distances(world), world.landmarks)
-        )
+        return all(d < agent_size + lm.size for d, lm in zip(self._min_distances(world), world.landmarks))
 
 
 class _TaskSimpleEnv(SimpleEnv):
@@ -163,8 +161,7 @@ class ParticleTaskEnv(ParallelEnv):
 
     def _observations(self) -> dict[str, np.ndarray]:
         return {
-            agent.name: self.scenario.observation(agent, self.world).astype(np.float32)
-            for agent in self._world_agents
+            agent.name: self.scenario.observation(agent, self.world).astype(np.float32) for agent in self._world_agents
         }
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -1,0 +1,200 @@
+"""Learning benchmark: success rate vs env steps with the thesis settings, per seed, resumable.
+
+    python benchmarks/learning.py --algo maddpg --task speaker_listener --seeds 0,1,2
+
+Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
+``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
+``benchmarks/results/learning_<algo>_<task>_s<seed>.json``. Rerunning the command resumes unfinished seeds from
+their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run as one
+batch of envs every ``--eval-freq`` env steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def atomic_write_json(path: str, data: Any) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+def evaluate(model: Any, task: str, n_episodes: int, seed: int) -> tuple[float, float]:
+    """Success rate and mean (mean-agent) return of ``n_episodes`` deterministic episodes, one batch of envs."""
+    from sb3_marl.envs import make_vec_env
+
+    env = make_vec_env(task, n_envs=n_episodes, seed=seed)
+    obs = env.reset()
+    done = np.zeros(n_episodes, dtype=bool)
+    successes = np.zeros(n_episodes)
+    returns = np.zeros(n_episodes)
+    while not done.all():
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, rewards, dones, infos = env.step(actions)
+        returns += np.where(done, 0.0, rewards)
+        for k in np.flatnonzero(dones & ~done):
+            successes[k] = float(infos[k].get("is_success", False))
+        done |= dones
+    env.close()
+    return float(successes.mean()), float(returns.mean())
+
+
+def run_seed(args: dict[str, Any]) -> dict[str, Any]:
+    import torch as th
+
+    th.set_num_threads(args["threads"])
+    from sb3_marl import MADDPG
+    from sb3_marl.envs import make_vec_env
+
+    algo_cls = {"maddpg": MADDPG}
+    if args["algo"] == "rec_maddpg":
+        from sb3_marl import RecMADDPG
+
+        algo_cls["rec_maddpg"] = RecMADDPG
+    cls = algo_cls[args["algo"]]
+    seed, task = args["seed"], args["task"]
+    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}_s{seed}")
+    result_path, ckpt_path, buffer_path = f"{stem}.json", f"{stem}_ckpt.zip", f"{stem}_buffer.pkl"
+    result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
+    if os.path.exists(result_path):
+        with open(result_path) as f:
+            result = json.load(f)
+        if result.get("finished"):
+            return result
+    env = make_vec_env(task, n_envs=args["n_envs"], seed=seed)
+    kwargs = dict(seed=seed, use_agent_models=args["agent_models"], device="cpu")
+    if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
+        model = cls.load(ckpt_path, env=env, device="cpu")
+        model.load_replay_buffer(buffer_path)
+        done_steps = model.num_timesteps
+        # Evaluations after the checkpoint are recomputed.
+        result["evaluations"] = [e for e in result["evaluations"] if e["timesteps"] <= done_steps]
+    else:
+        model = cls("MlpPolicy" if args["algo"] == "maddpg" else "MlpLstm", env, **kwargs)
+        done_steps = 0
+        result = {"evaluations": [], "wall_time": 0.0}
+    result.update(algo=args["algo"], task=task, seed=seed, n_envs=args["n_envs"], agent_models=args["agent_models"])
+    total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
+    while model.num_timesteps < total:
+        start = time.time()
+        target = min(total, (model.num_timesteps // eval_freq + 1) * eval_freq)
+        model.learn(target - model.num_timesteps, reset_num_timesteps=False)
+        result["wall_time"] += time.time() - start
+        success, ret = evaluate(model, task, args["eval_episodes"], seed=10_000 + seed)
+        fps = (model.num_timesteps - done_steps) / max(result["wall_time"], 1e-9)
+        result["evaluations"].append(
+            {
+                "timesteps": int(model.num_timesteps),
+                "success_rate": success,
+                "mean_return": ret,
+                "wall_time": result["wall_time"],
+            }
+        )
+        print(
+            f"[{args['algo']} {task} seed {seed}] {model.num_timesteps:>9d} steps  success {success:5.2f}  "
+            f"return {ret:8.2f}  {result['wall_time']:7.0f} s",
+            flush=True,
+        )
+        if model.num_timesteps % ckpt_freq < eval_freq or model.num_timesteps >= total:
+            model.save(f"{ckpt_path}.tmp.zip")
+            os.replace(f"{ckpt_path}.tmp.zip", ckpt_path)
+            model.save_replay_buffer(f"{buffer_path}.tmp.pkl")
+            os.replace(f"{buffer_path}.tmp.pkl", buffer_path)
+        result["env_steps_per_s"] = fps
+        atomic_write_json(result_path, result)
+    result["finished"] = True
+    atomic_write_json(result_path, result)
+    for path in (buffer_path,):
+        if os.path.exists(path):
+            os.remove(path)
+    return result
+
+
+def machine() -> str:
+    import torch as th
+
+    return f"{platform.platform()}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {th.__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", default="maddpg", choices=["maddpg", "rec_maddpg"])
+    parser.add_argument("--task", default="speaker_listener")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--timesteps", type=int, default=1_500_000)
+    parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--eval-freq", type=int, default=25_000)
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--checkpoint-freq", type=int, default=250_000)
+    parser.add_argument("--no-agent-models", action="store_true", help="Lowe's MADDPG (the thesis used models)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    os.makedirs(RESULTS, exist_ok=True)
+    jobs = [
+        dict(
+            algo=args.algo,
+            task=args.task,
+            seed=s,
+            timesteps=args.timesteps,
+            n_envs=args.n_envs,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            checkpoint_freq=args.checkpoint_freq,
+            agent_models=not args.no_agent_models,
+            threads=args.threads,
+        )
+        for s in seeds
+    ]
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        results = list(pool.map(run_seed, jobs))
+    rows = []
+    print(f"\nmachine: {machine()}")
+    print(
+        f"{args.algo} on {args.task}, {args.timesteps} env steps, n_envs={args.n_envs}, "
+        f"agent models {'on' if not args.no_agent_models else 'off'}"
+    )
+    print("| seed | final success | best success | first step >= 0.9 | final return | env steps/s | wall time (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        ev = r["evaluations"]
+        first = next((e["timesteps"] for e in ev if e["success_rate"] >= 0.9), None)
+        rows.append(r)
+        print(
+            f"| {r['seed']} | {ev[-1]['success_rate']:.2f} | {max(e['success_rate'] for e in ev):.2f} | "
+            f"{first if first is not None else '-'} | {ev[-1]['mean_return']:.2f} | "
+            f"{r.get('env_steps_per_s', 0):.0f} | {r['wall_time']:.0f} |"
+        )
+    steps = sorted({e["timesteps"] for r in results for e in r["evaluations"]})
+    print("\nsuccess rate vs env steps (columns: seeds)")
+    for t in steps[:: max(1, len(steps) // 15)] + ([steps[-1]] if steps else []):
+        vals = [
+            next((e["success_rate"] for e in r["evaluations"] if e["timesteps"] == t), float("nan")) for r in results
+        ]
+        print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
+    atomic_write_json(
+        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}_summary.json"),
+        {"machine": machine(), "args": vars(args), "runs": rows},
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,436 @@
+"""The shared skeleton of MADDPG and Rec-MADDPG on top of SB3's ``OffPolicyAlgorithm``.
+
+It resolves task names / ParallelEnvs into our VecEnv, counts every frequency in environment steps, stores
+exactly the soft action vectors sent to the env, keeps the agent models (Algorithm 4) and the logging.
+Subclasses provide the replay storage and :meth:`_update` (the critic and actor losses).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pathlib
+from collections import deque
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from sb3_marl.common.agents import BOX, AgentSpec
+from sb3_marl.common.buffers import MultiAgentSamples
+from sb3_marl.common.distributions import (
+    argmax_agreement_split,
+    categorical_entropy_split,
+    categorical_kl_split,
+    relaxed_log_prob_split,
+)
+from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, make_vec_env
+from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
+from sb3_marl.common.policies import CRITIC_INPUTS, MultiAgentPolicy
+
+SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
+
+
+def _positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _positive_float(name: str, value: Any, allow_zero: bool = False) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise ValueError(f"{name} must be a number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return float(value)
+
+
+class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
+    """Base of MADDPG and Rec-MADDPG. See :class:`sb3_marl.MADDPG` for the parameters."""
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
+    policy: MultiAgentPolicy
+    #: the length of an episode in the thesis tasks (the agent-model window of the thesis code counts episodes)
+    max_episode_steps = 25
+
+    def __init__(
+        self,
+        policy: str | type[MultiAgentPolicy],
+        env: GymEnv | str | ParallelEnv | None,
+        learning_rate: float = 1e-3,
+        critic_learning_rate: float = 1e-2,
+        buffer_size: int = 1_000_000,
+        learning_starts: int | None = None,
+        batch_size: int = 1024,
+        tau: float = 0.01,
+        gamma: float = 0.95,
+        train_freq: int = 100,
+        gradient_steps: int = 1,
+        gumbel_temperature: float = 1.0,
+        actor_logit_reg: float = 1e-3,
+        max_grad_norm: float = 0.5,
+        critic_inputs: str = "joint",
+        other_obs_sigma: float = 0.0,
+        other_act_tau: float | None = None,
+        use_agent_models: bool = False,
+        model_learning_rate: float = 1e-4,
+        model_gradient_steps: int = 20,
+        model_batch_size: int = 64,
+        model_window: int = 5000,
+        model_entropy_coef: float = 1e-3,
+        thesis_code_compat: bool = False,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        validate_noise(other_obs_sigma, other_act_tau)
+        if critic_inputs not in CRITIC_INPUTS:
+            raise ValueError(f"critic_inputs must be one of {CRITIC_INPUTS}, got {critic_inputs!r}")
+        if isinstance(train_freq, tuple):
+            if len(train_freq) != 2 or train_freq[1] != "step":
+                raise ValueError(f"train_freq counts environment steps: give an int or (n, 'step'), got {train_freq!r}")
+            train_freq = train_freq[0]
+        train_freq = _positive_int("train_freq", train_freq)
+        batch_size = _positive_int("batch_size", batch_size)
+        if learning_starts is None:
+            learning_starts = self.default_learning_starts(batch_size)
+        _positive_int("learning_starts", learning_starts, minimum=0)
+        _positive_int("buffer_size", buffer_size)
+        _positive_int("gradient_steps", gradient_steps, minimum=0)
+        _positive_int("model_gradient_steps", model_gradient_steps, minimum=0)
+        _positive_int("model_batch_size", model_batch_size)
+        _positive_int("model_window", model_window)
+        _positive_float("gumbel_temperature", gumbel_temperature)
+        _positive_float("max_grad_norm", max_grad_norm)
+        _positive_float("actor_logit_reg", actor_logit_reg, allow_zero=True)
+        _positive_float("model_entropy_coef", model_entropy_coef, allow_zero=True)
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau!r}")
+
+        # Resolve the policy alias and the env before BaseAlgorithm sees them (it would reject "MlpPolicy" for a
+        # Dict observation space and send a task name to gym.make).
+        if isinstance(policy, str):
+            if policy not in self.policy_aliases:
+                raise ValueError(
+                    f"unknown policy {policy!r} for {type(self).__name__}; accepted: {list(self.policy_aliases)}"
+                )
+            policy = self.policy_aliases[policy]
+        if env is not None:
+            env = self._wrap_env(env, verbose)
+            self.agent_spec: AgentSpec = get_agent_spec(env)
+
+        self.critic_learning_rate = critic_learning_rate
+        self.gumbel_temperature = gumbel_temperature
+        self.actor_logit_reg = actor_logit_reg
+        self.max_grad_norm = max_grad_norm
+        self.critic_inputs = critic_inputs
+        self.other_obs_sigma = float(other_obs_sigma)
+        self.other_act_tau = None if other_act_tau is None else float(other_act_tau)
+        self.use_agent_models = use_agent_models
+        self.model_learning_rate = model_learning_rate
+        self.model_gradient_steps = model_gradient_steps
+        self.model_batch_size = model_batch_size
+        self.model_window = model_window
+        self.model_entropy_coef = model_entropy_coef
+        self.thesis_code_compat = thesis_code_compat
+
+        super().__init__(
+            policy=policy,
+            env=env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            support_multi_env=True,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self._agent_ep_returns: deque = deque(maxlen=stats_window_size)
+        if _init_setup_model:
+            self._setup_model()
+
+    @classmethod
+    def default_learning_starts(cls, batch_size: int) -> int:
+        """openai/maddpg trains once the buffer holds ``batch_size x 25`` transitions."""
+        return batch_size * cls.max_episode_steps
+
+    # -- environments ----------------------------------------------------------------------------------
+    @staticmethod
+    def _wrap_env(env: Any, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """A task name, a ParallelEnv, a :class:`MultiAgentEnv` or a VecEnv of them -> our VecEnv."""
+        if isinstance(env, (str, ParallelEnv)):
+            return make_vec_env(env)
+        if isinstance(env, VecEnv):
+            get_agent_spec(env)  # raises a clear error for a VecEnv of something else
+            return env
+        if isinstance(getattr(env, "unwrapped", None), MultiAgentEnv):
+            wrapped = env if isinstance(env, Monitor) else Monitor(env)
+            return DummyVecEnv([lambda: wrapped])
+        raise ValueError(
+            f"unsupported env {env!r}: give a task name, a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv of them"
+        )
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        env = self._wrap_env(env, self.verbose)
+        spec = get_agent_spec(env)
+        if spec != self.agent_spec:
+            raise ValueError(
+                f"the new env's agents {spec.to_dict()} differ from the model's {self.agent_spec.to_dict()}"
+            )
+        super().set_env(env, force_reset=force_reset)
+
+    # -- model -----------------------------------------------------------------------------------------
+    def _make_replay_buffer(self) -> Any:
+        raise NotImplementedError
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.observation_model = OtherAgentsObservationModel(
+            self.agent_spec, self.other_obs_sigma, self.other_act_tau, per_subspace=not self.thesis_code_compat
+        )
+        if self.replay_buffer is None:
+            self.replay_buffer = self._make_replay_buffer()
+        kwargs = dict(self.policy_kwargs)
+        kwargs.update(
+            agent_spec=self.agent_spec,
+            critic_lr=self.critic_learning_rate,
+            model_lr=self.model_learning_rate,
+            critic_inputs=self.critic_inputs,
+            use_agent_models=self.use_agent_models,
+            gumbel_temperature=self.gumbel_temperature,
+        )
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
+        self.policy = self.policy.to(self.device)
+        self.train_freq = TrainFreq(
+            int(self.train_freq if isinstance(self.train_freq, int) else self.train_freq.frequency),
+            TrainFrequencyUnit.STEP,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "observation_model"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        names = ["policy", "policy.actor_optimizer", "policy.critic_optimizer"]
+        if self.policy.model_optimizer is not None:
+            names.append("policy.model_optimizer")
+        return names, []
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        buffer = load_from_pkl(path, self.verbose)
+        expected = type(self.replay_buffer)
+        if not isinstance(buffer, expected):
+            raise ValueError(f"{path} holds a {type(buffer).__name__}, expected a {expected.__name__}")
+        if buffer.spec != self.agent_spec:
+            raise ValueError(f"the replay buffer in {path} was stored for other agents: {buffer.spec.to_dict()}")
+        buffer.device = self.device
+        self.replay_buffer = buffer
+
+    # -- collecting ----------------------------------------------------------------------------------
+    def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
+        """Exploration: each agent's Gumbel-Softmax sample, also during warm-up (the untrained policy's own
+        distribution, as in openai/maddpg; not ``action_space.sample()``). The soft vector sent to the env is
+        stored unchanged (no rescaling to [-1, 1])."""
+        self.policy.set_training_mode(False)
+        action = self.policy.explore(self._last_obs).reshape(n_envs, -1).astype(np.float32)
+        return action, action
+
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
+        super()._update_info_buffer(infos, dones)
+        for idx, info in enumerate(infos):
+            if info.get("agent_returns") is not None and (dones is None or dones[idx]):
+                self._agent_ep_returns.append(np.asarray(info["agent_returns"], dtype=np.float64))
+
+    def dump_logs(self) -> None:
+        if self._agent_ep_returns:
+            returns = np.stack(list(self._agent_ep_returns))
+            for i, name in enumerate(self.agent_spec.names):
+                self.logger.record(f"rollout/{name}/ep_rew_mean", float(returns[:, i].mean()))
+        super().dump_logs()
+
+    def _updates_due(self, steps_before: int, steps_after: int) -> int:
+        """Update rounds whose train_freq boundary was crossed (in env steps) at or after learning_starts."""
+        freq = self.train_freq.frequency
+        first_k = max(steps_before // freq + 1, math.ceil(max(self.learning_starts, 1) / freq))
+        last_k = steps_after // freq
+        return max(0, last_k - first_k + 1)
+
+    def learn(
+        self: SelfMultiAgentOffPolicy,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "run",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMultiAgentOffPolicy:
+        """Train for ``total_timesteps`` environment steps (one joint step of all agents = 1, whatever n_envs).
+
+        One update round of all agents (``gradient_steps`` updates each) per ``train_freq`` env steps; the
+        remainder carries over vector steps, so the update-to-data ratio does not depend on ``n_envs``.
+        """
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        assert self.env is not None
+        n_envs = self.env.num_envs
+        freq = self.train_freq.frequency
+        while self.num_timesteps < total_timesteps:
+            steps_before = self.num_timesteps
+            next_boundary = (steps_before // freq + 1) * freq
+            vec_steps = max(1, math.ceil((next_boundary - steps_before) / n_envs))
+            rollout = self.collect_rollouts(
+                self.env,
+                train_freq=TrainFreq(vec_steps, TrainFrequencyUnit.STEP),
+                action_noise=None,
+                callback=callback,
+                learning_starts=self.learning_starts,
+                replay_buffer=self.replay_buffer,  # type: ignore[arg-type]
+                log_interval=log_interval,
+            )
+            if not rollout.continue_training:
+                break
+            rounds = self._updates_due(steps_before, self.num_timesteps)
+            if rounds > 0 and self.gradient_steps > 0 and self.replay_buffer.size() > 0:
+                self.train(gradient_steps=self.gradient_steps * rounds, batch_size=self.batch_size)
+        callback.on_training_end()
+        return self
+
+    # -- training ----------------------------------------------------------------------------------------
+    def _clip(self, modules: th.nn.ModuleList) -> None:
+        """Clip each agent's gradient norm separately (each agent is its own learner)."""
+        for module in modules:
+            th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
+
+    def _model_pairs(self) -> list[tuple[int, int]]:
+        n = self.agent_spec.n_agents
+        pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+        if self.thesis_code_compat:
+            # The thesis code trained only the first modelled agent of every agent (a bug kept for reproduction).
+            firsts = {}
+            for i, j in pairs:
+                firsts.setdefault(i, j)
+            pairs = list(firsts.items())
+        return pairs
+
+    def _model_window(self) -> int:
+        if self.thesis_code_compat:
+            # The thesis code's window counts episodes: take that many episodes of the full length.
+            return self.model_window * self.max_episode_steps
+        return self.model_window
+
+    def _sample_model_batch(self) -> MultiAgentSamples:
+        """Recent transitions, each agent's view (agent-model training)."""
+        return self.replay_buffer.sample_recent(self.model_batch_size, self._model_window())
+
+    def _agent_model_loss(
+        self, i: int, j: int, obs_view: th.Tensor, act_view: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Eq 2.27 / 3.7: ``-log p(a_obs | o_obs) - coef * H`` of agent i's model of agent j; also its logits."""
+        policy, spec = self.policy, self.agent_spec
+        logits = policy.agent_model(i, j)(obs_view[:, policy.obs_slices[j]])
+        target = act_view[:, policy.act_slices[j]]
+        if spec.action_kinds[j] == BOX:
+            # A Gaussian likelihood with a fixed std: the negative log-likelihood is the squared error.
+            return ((policy.box_action(j, logits) - target) ** 2).sum(-1).mean(), logits
+        split = spec.action_splits[j]
+        nll = -relaxed_log_prob_split(logits, target, split, temperature=1.0).mean()
+        entropy = categorical_entropy_split(logits, split).mean()
+        return nll - self.model_entropy_coef * entropy, logits
+
+    def _train_agent_models(self) -> dict[str, float]:
+        """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view."""
+        policy, spec = self.policy, self.agent_spec
+        pairs = self._model_pairs()
+        if policy.model_optimizer is None or not pairs or self.model_gradient_steps == 0:
+            return {}
+        stats: dict[str, float] = {}
+        for step in range(self.model_gradient_steps):
+            batch = self._sample_model_batch()
+            obs_views, act_views = batch.obs, batch.actions
+            losses, logits = {}, {}
+            for i, j in pairs:
+                losses[(i, j)], logits[(i, j)] = self._agent_model_loss(i, j, obs_views[i], act_views[i])
+            policy.model_optimizer.zero_grad()
+            th.stack(list(losses.values())).sum().backward()
+            policy.model_optimizer.step()
+            if step == self.model_gradient_steps - 1:
+                with th.no_grad():
+                    for (i, j), loss in losses.items():
+                        name_i, name_j = spec.names[i], spec.names[j]
+                        stats[f"{name_i}/model_{name_j}/loss"] = loss.item()
+                        if spec.action_kinds[j] != BOX:
+                            split = spec.action_splits[j]
+                            # The true policy at the true observation vs the model at the observed one.
+                            true_logits = policy.actors[j](obs_views[j][:, policy.obs_slices[j]])
+                            stats[f"{name_i}/model_{name_j}/kl"] = (
+                                categorical_kl_split(true_logits, logits[(i, j)], split).mean().item()
+                            )
+                            stats[f"{name_i}/model_{name_j}/argmax_agreement"] = argmax_agreement_split(
+                                true_logits, logits[(i, j)], split
+                            ).item()
+        for i, name in enumerate(spec.names):
+            own = [(i, j) for (a, j) in pairs if a == i]
+            if own:
+                stats[f"{name}/model_loss"] = float(
+                    np.mean([stats[f"{name}/model_{spec.names[j]}/loss"] for _, j in own])
+                )
+                kls = [stats.get(f"{name}/model_{spec.names[j]}/kl") for _, j in own]
+                kls = [k for k in kls if k is not None]
+                if kls:
+                    stats[f"{name}/model_kl"] = float(np.mean(kls))
+        return stats
+
+    def _target_actions(self, i: int, next_obs_view: th.Tensor) -> th.Tensor:
+        """The joint next action of agent i's target (eq 2.26 / 2.28): its own target actor on its own next
+        observation, and for every other agent j its model of j (with agent models) or j's target actor, both
+        on agent i's view of o_j; softmax probabilities (deterministic), as in the thesis code."""
+        policy = self.policy
+        parts = []
+        for j in range(self.agent_spec.n_agents):
+            net = policy.agent_model(i, j) if (self.use_agent_models and j != i) else policy.actors_target[j]
+            parts.append(policy.to_action(j, net(next_obs_view[..., policy.obs_slices[j]])))
+        return th.cat(parts, dim=-1)
+
+    def _update(self, batch_size: int) -> dict[str, float]:
+        """One update round of all agents; returns the statistics to log."""
+        raise NotImplementedError
+
+    def train(self, gradient_steps: int, batch_size: int) -> None:
+        self.policy.set_training_mode(True)
+        # Only the actors follow learning_rate (which may be a schedule); critics and models keep their own.
+        self._update_learning_rate([self.policy.actor_optimizer])
+        stats: dict[str, list[float]] = {}
+        for _ in range(gradient_steps):
+            round_stats = self._train_agent_models() if self.use_agent_models else {}
+            round_stats.update(self._update(batch_size))
+            for key, value in round_stats.items():
+                stats.setdefault(key, []).append(value)
+            self._n_updates += 1
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, values in stats.items():
+            self.logger.record(f"train/{key}", float(np.mean(values)))

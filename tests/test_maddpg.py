@@ -1,0 +1,523 @@
+"""MADDPG: SB3 conformity, the update math, the observation model and agent models."""
+
+from __future__ import annotations
+
+import glob
+import math
+import os
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_marl import MADDPG
+from sb3_marl.common.buffers import MultiAgentReplayBuffer
+from sb3_marl.common.distributions import (
+    categorical_entropy_split,
+    gumbel_softmax_split,
+    relaxed_log_prob,
+    relaxed_log_prob_split,
+    resample_actions_split,
+    softmax_split,
+)
+from sb3_marl.common.observation_model import OtherAgentsObservationModel
+from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
+from sb3_marl.maddpg import MlpPolicy
+
+SMALL = dict(batch_size=32, learning_starts=100, buffer_size=5000, model_batch_size=16, model_gradient_steps=2)
+
+
+def small_model(env="speaker_listener", **kwargs) -> MADDPG:
+    params = {**SMALL, "seed": 0, "device": "cpu", **kwargs}
+    return MADDPG("MlpPolicy", env, **params)
+
+
+def flat_params(module: th.nn.Module) -> th.Tensor:
+    return th.cat([p.detach().flatten() for p in module.parameters()])
+
+
+# -- construction ------------------------------------------------------------------------------------------
+def test_policy_aliases_and_bad_policy():
+    assert MADDPG.policy_aliases["MlpPolicy"] is MlpPolicy
+    assert MADDPG.policy_aliases["Mlp"] is MlpPolicy
+    assert isinstance(small_model().policy, MlpPolicy)
+    with pytest.raises(ValueError, match="unknown policy 'CnnPolicy'.*MlpPolicy"):
+        MADDPG("CnnPolicy", "speaker_listener")
+
+
+@pytest.mark.parametrize("kind", ["name", "parallel", "adapter", "vec"])
+def test_env_inputs_resolve_to_the_same_agents(kind):
+    env = {
+        "name": "speaker_listener",
+        "parallel": make_parallel_env("speaker_listener"),
+        "adapter": MultiAgentEnv(make_parallel_env("speaker_listener")),
+        "vec": make_vec_env("speaker_listener", n_envs=2),
+    }[kind]
+    model = small_model(env)
+    assert model.agent_spec.names == ("speaker_0", "listener_0")
+    assert model.agent_spec.action_splits == ((3,), (5,))
+    model.learn(200)
+    assert model.num_timesteps == 200
+
+
+def test_bad_env_and_arguments():
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        MADDPG("MlpPolicy", "nope")
+    with pytest.raises(ValueError, match="unsupported env"):
+        MADDPG("MlpPolicy", 42)
+    with pytest.raises(ValueError, match="other_obs_sigma must be a number >= 0, got -0.1"):
+        small_model(other_obs_sigma=-0.1)
+    with pytest.raises(ValueError, match="other_act_tau must be None .* > 0, got 0"):
+        small_model(other_act_tau=0)
+    with pytest.raises(ValueError, match="critic_inputs must be one of .*'joint'.*got 'all'"):
+        small_model(critic_inputs="all")
+    with pytest.raises(ValueError, match="train_freq must be an integer >= 1, got 0"):
+        small_model(train_freq=0)
+    with pytest.raises(ValueError, match="train_freq counts environment steps"):
+        small_model(train_freq=(1, "episode"))
+
+
+def test_default_hyperparameters_are_the_thesis_ones():
+    model = MADDPG("MlpPolicy", "speaker_listener", buffer_size=1000)
+    assert (model.learning_rate, model.critic_learning_rate, model.gamma, model.tau) == (1e-3, 1e-2, 0.95, 0.01)
+    assert (model.batch_size, model.train_freq.frequency, model.gradient_steps) == (1024, 100, 1)
+    assert model.learning_starts == 1024 * 25  # openai/maddpg: batch x episode length
+    assert (model.actor_logit_reg, model.max_grad_norm, model.gumbel_temperature) == (1e-3, 0.5, 1.0)
+    assert model.policy.net_arch == [64, 64]
+    assert MADDPG("MlpPolicy", "speaker_listener").buffer_size == 1_000_000
+
+
+@pytest.mark.parametrize("task", ["speaker_listener", "reference", "spread", "simple_adversary_v3"])
+def test_run(task):
+    model = small_model(task, use_agent_models=True, other_obs_sigma=0.2, other_act_tau=2.0)
+    model.learn(400)
+    assert model._n_updates == 4  # boundaries 100, 200, 300, 400
+    obs = model.env.reset()
+    actions, state = model.predict(obs, deterministic=True)
+    assert state is None
+    assert actions.shape == (1, model.agent_spec.joint_action_dim)
+    for sl, split in zip(model.agent_spec.action_slices(), model.agent_spec.action_splits):
+        parts = np.split(actions[0, sl], np.cumsum(split)[:-1])
+        for part in parts:
+            assert part.sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_general_sum_critics_learn_from_their_own_reward():
+    model = small_model("simple_adversary_v3")
+    model.learn(300)
+    rewards = model.replay_buffer.rewards[: model.replay_buffer.size()]
+    # the adversary's reward is not the good agents' reward: per-agent rewards are stored, not the mean
+    assert not np.allclose(rewards[:, 0], rewards[:, 1])
+
+
+# -- math --------------------------------------------------------------------------------------------------
+def test_softmax_split_by_hand():
+    logits = th.tensor([[0.0, math.log(3.0), 1.0, 1.0, 1.0]])
+    out = softmax_split(logits, (2, 3))
+    np.testing.assert_allclose(out.numpy(), [[0.25, 0.75, 1 / 3, 1 / 3, 1 / 3]], rtol=1e-6)
+
+
+def test_gumbel_softmax_samples_follow_the_softmax():
+    th.manual_seed(0)
+    logits = th.tensor([[0.0, 1.0, 2.0, 0.0, 0.0]]).repeat(20000, 1)
+    sample = gumbel_softmax_split(logits, (3, 2), temperature=1.0)
+    np.testing.assert_allclose(sample[:, :3].sum(-1).numpy(), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(sample[:, 3:].sum(-1).numpy(), 1.0, rtol=1e-5)
+    # The argmax of a Gumbel-Softmax sample is distributed as the categorical softmax(logits).
+    freq = th.bincount(sample[:, :3].argmax(-1), minlength=3).float() / 20000
+    np.testing.assert_allclose(freq.numpy(), th.softmax(logits[0, :3], -1).numpy(), atol=0.015)
+
+
+def test_relaxed_log_prob_equals_torch_distribution():
+    th.manual_seed(1)
+    logits = th.randn(6, 4)
+    dist = th.distributions.RelaxedOneHotCategorical(th.tensor(0.7), logits=logits)
+    value = dist.sample()
+    np.testing.assert_allclose(relaxed_log_prob(logits, value, 0.7).numpy(), dist.log_prob(value).numpy(), rtol=1e-4)
+    # summed over sub-spaces
+    logits2 = th.randn(6, 3)
+    dist2 = th.distributions.RelaxedOneHotCategorical(th.tensor(1.0), logits=logits2)
+    value2 = dist2.sample()
+    dist1 = th.distributions.RelaxedOneHotCategorical(th.tensor(1.0), logits=logits)
+    value1 = dist1.sample()
+    total = relaxed_log_prob_split(th.cat([logits, logits2], -1), th.cat([value1, value2], -1), (4, 3))
+    np.testing.assert_allclose(total.numpy(), (dist1.log_prob(value1) + dist2.log_prob(value2)).numpy(), rtol=1e-4)
+
+
+def _hand_batch(model: MADDPG, batch: int = 4):
+    """Fill the buffer with a few transitions and return one sample of all of them (in order)."""
+    buf = model.replay_buffer
+    spec = model.agent_spec
+    rng = np.random.default_rng(0)
+    for k in range(batch):
+        obs = {n: rng.normal(size=(1, d)).astype(np.float32) for n, d in zip(spec.names, spec.obs_dims)}
+        nxt = {n: rng.normal(size=(1, d)).astype(np.float32) for n, d in zip(spec.names, spec.obs_dims)}
+        action = np.concatenate(
+            [rng.dirichlet(np.ones(s), size=1) for split in spec.action_splits for s in split], axis=1
+        ).astype(np.float32)
+        info = {"agent_rewards": np.array([k + 0.5, -k]), "TimeLimit.truncated": k == 2}
+        buf.add(obs, nxt, action, np.array([0.0]), np.array([k >= 2]), [info])
+    return buf._views(np.arange(batch))
+
+
+def test_critic_target_on_a_hand_made_batch():
+    model = small_model()
+    batch = _hand_batch(model)
+    policy = model.policy
+    # terminated only on success: row 2 is a time-limit truncation, row 3 a real terminal step
+    np.testing.assert_array_equal(batch.terminated[:, 0].numpy(), [0, 0, 0, 1])
+    targets = model.critic_targets(batch)
+    for i in range(2):
+        nxt = batch.next_obs[i]
+        a_speaker = th.softmax(policy.actors_target[0](nxt[:, :3]), -1)
+        a_listener = th.softmax(policy.actors_target[1](nxt[:, 3:]), -1)
+        q_next = policy.critics_target[i](th.cat([nxt, a_speaker, a_listener], -1))
+        reward = batch.rewards[:, i : i + 1]
+        expected = reward + 0.95 * q_next * th.tensor([[1.0], [1.0], [1.0], [0.0]])
+        np.testing.assert_allclose(targets[i].numpy(), expected.detach().numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(targets[0, 3, 0].item(), 3.5, rtol=1e-6)  # r_0 = k + 0.5, no bootstrap
+    np.testing.assert_allclose(targets[1, 3, 0].item(), -3.0, rtol=1e-6)
+
+
+def test_critic_target_uses_agent_models_for_the_others():
+    model = small_model(use_agent_models=True)
+    batch = _hand_batch(model)
+    policy = model.policy
+    targets = model.critic_targets(batch)
+    nxt = batch.next_obs[0]
+    a_own = th.softmax(policy.actors_target[0](nxt[:, :3]), -1)
+    a_model = th.softmax(policy.agent_model(0, 1)(nxt[:, 3:]), -1)  # eq 2.28: agent 0's model of agent 1
+    q_next = policy.critics_target[0](th.cat([nxt, a_own, a_model], -1))
+    expected = batch.rewards[:, :1] + 0.95 * (1 - batch.terminated) * q_next
+    np.testing.assert_allclose(targets[0].numpy(), expected.detach().numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_actor_loss_by_hand():
+    model = small_model()
+    batch = _hand_batch(model)
+    policy = model.policy
+    _, losses = model.actor_loss(batch)
+    logits = policy.actors[1](batch.obs[1][:, 3:])
+    actions = th.cat([batch.actions[1][:, :3], th.softmax(logits, -1)], -1)
+    q = policy.critics[1](th.cat([batch.obs[1], actions], -1))
+    expected = -q.mean() + 1e-3 * (logits**2).mean()
+    assert losses[1].item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_gradient_clipping_per_agent():
+    model = small_model(max_grad_norm=0.5)
+    batch = _hand_batch(model)
+    batch = batch._replace(rewards=batch.rewards * 1e4)  # huge TD errors
+    total, _, _ = model.critic_loss(batch)
+    model.policy.critic_optimizer.zero_grad()
+    total.backward()
+    norms_before = [th.norm(th.stack([p.grad.norm() for p in c.parameters()])).item() for c in model.policy.critics]
+    assert min(norms_before) > 0.5
+    model._clip(model.policy.critics)
+    for critic in model.policy.critics:
+        norm = th.norm(th.stack([p.grad.norm() for p in critic.parameters()])).item()
+        assert norm == pytest.approx(0.5, rel=1e-4)
+
+
+def test_agent_model_loss_by_hand():
+    model = small_model(use_agent_models=True, model_entropy_coef=0.1)
+    batch = _hand_batch(model)
+    loss, logits = model._agent_model_loss(1, 0, batch.obs[1], batch.actions[1])
+    expected_logits = model.policy.agent_model(1, 0)(batch.obs[1][:, :3])
+    dist = th.distributions.RelaxedOneHotCategorical(th.tensor(1.0), logits=expected_logits)
+    target = batch.actions[1][:, :3]
+    entropy = th.distributions.Categorical(logits=expected_logits).entropy()
+    expected = -dist.log_prob(target).mean() - 0.1 * entropy.mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-4)
+    np.testing.assert_allclose(
+        categorical_entropy_split(expected_logits, (3,)).detach().numpy(), entropy.detach().numpy(), rtol=1e-5
+    )
+
+
+def test_all_agent_models_train_and_improve():
+    model = small_model("spread", use_agent_models=True, model_gradient_steps=10, learning_starts=0)
+    model.learn(200)
+    before = {k: flat_params(m).clone() for k, m in model.policy.agent_models.items()}
+    assert len(before) == 6  # 3 agents x 2 models each
+    first = model._train_agent_models()
+    for _ in range(10):
+        last = model._train_agent_models()
+    for key, module in model.policy.agent_models.items():
+        assert not th.equal(before[key], flat_params(module)), f"model {key} was not trained"
+    for name in model.agent_spec.names:
+        assert f"{name}/model_loss" in last and f"{name}/model_kl" in last
+        assert 0.0 <= last[f"{name}/model_agent_{(int(name[-1]) + 1) % 3}/argmax_agreement"] <= 1.0
+    assert np.mean([last[f"{n}/model_loss"] for n in model.agent_spec.names]) < np.mean(
+        [first[f"{n}/model_loss"] for n in model.agent_spec.names]
+    )
+
+
+def test_thesis_code_compat_trains_only_the_first_model():
+    model = small_model("spread", use_agent_models=True, thesis_code_compat=True, learning_starts=0)
+    assert model._model_pairs() == [(0, 1), (1, 0), (2, 0)]
+    model.learn(200)
+    before = {k: flat_params(m).clone() for k, m in model.policy.agent_models.items()}
+    model._train_agent_models()
+    changed = {k for k, m in model.policy.agent_models.items() if not th.equal(before[k], flat_params(m))}
+    assert changed == {"0_1", "1_0", "2_0"}
+
+
+# -- observation model -------------------------------------------------------------------------------------
+def _noisy_buffer(sigma=0.5, tau=None, redraw=False, n=2000, task="spread"):
+    spec = MultiAgentEnv(make_parallel_env(task)).agent_spec
+    model = OtherAgentsObservationModel(spec, sigma, tau, per_subspace=not redraw)
+    buf = MultiAgentReplayBuffer(n, spec, model, n_envs=n, seed=0, redraw_noise=redraw)
+    rng = np.random.default_rng(1)
+    obs = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}
+    nxt = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}
+    actions = np.concatenate(
+        [rng.dirichlet(np.ones(s), size=n) for split in spec.action_splits for s in split], axis=1
+    ).astype(np.float32)
+    infos = [{"agent_rewards": np.zeros(spec.n_agents)} for _ in range(n)]
+    buf.add(obs, nxt, actions, np.zeros(n), np.zeros(n, dtype=bool), infos)
+    return buf, model
+
+
+def test_observation_noise_statistics_and_views():
+    buf, model = _noisy_buffer(sigma=0.5)
+    idx = np.arange(2000)
+    views = buf._views(idx)
+    true_obs = th.as_tensor(buf.observations)
+    for i in range(3):
+        own = model.obs_slices[i]
+        np.testing.assert_array_equal(views.obs[i][:, own].numpy(), true_obs[:, own].numpy())  # own data exact
+        noise = (views.obs[i] - true_obs)[:, model.others_obs_idx[i]].numpy()
+        assert abs(noise.mean()) < 0.01
+        assert noise.std() == pytest.approx(0.5, rel=0.02)
+        next_noise = (views.next_obs[i] - th.as_tensor(buf.next_observations))[:, model.others_obs_idx[i]].numpy()
+        assert next_noise.std() == pytest.approx(0.5, rel=0.02)  # next observations are noisy too
+    # drawn once per stored step: sampling again gives the same view; viewers draw independently
+    np.testing.assert_array_equal(buf._views(idx).obs.numpy(), views.obs.numpy())
+    shared = model.obs_slices[2]  # agent 2's obs as seen by agents 0 and 1
+    assert not np.allclose(views.obs[0][:, shared].numpy(), views.obs[1][:, shared].numpy())
+
+
+def test_thesis_code_compat_redraws_noise_and_keeps_next_obs_exact():
+    buf, model = _noisy_buffer(sigma=0.5, tau=2.0, redraw=True)
+    idx = np.arange(100)
+    a, b = buf._views(idx), buf._views(idx)
+    assert not np.allclose(a.obs.numpy(), b.obs.numpy())
+    np.testing.assert_array_equal(a.next_obs[0].numpy(), buf.next_observations[idx])
+    assert buf.nbytes() < 2000 * 200 * 4  # nothing but the exact data is stored
+    # whole action vector of an agent resampled as one simplex (thesis code): sums to 1 over move + comm
+    others = a.actions[0][:, model.others_act_idx[0]].numpy()
+    np.testing.assert_allclose(others[:, :10].sum(-1), 1.0, rtol=1e-4)
+
+
+def _mean_entropy(actions: np.ndarray, split) -> float:
+    total, start = 0.0, 0
+    for size in split:
+        p = np.clip(actions[:, start : start + size], 1e-12, 1)
+        total += float(-(p * np.log(p)).sum(-1).mean())
+        start += size
+    return total
+
+
+def test_action_noise_stays_on_the_simplex_and_entropy_rises_with_tau():
+    entropies = []
+    for tau in (0.5, 2.0, 8.0):
+        buf, model = _noisy_buffer(sigma=0.0, tau=tau)
+        views = buf._views(np.arange(2000))
+        observed = views.actions[0][:, model.others_act_idx[0]].numpy()
+        split = [5, 5, 5, 5]  # agents 1 and 2: move 5, comm 5
+        start = 0
+        for size in split:
+            np.testing.assert_allclose(observed[:, start : start + size].sum(-1), 1.0, atol=2e-3)  # float16
+            start += size
+        np.testing.assert_array_equal(views.actions[0][:, :10].numpy(), buf.actions[:, :10])  # own action exact
+        entropies.append(_mean_entropy(observed, split))
+    assert entropies[0] < entropies[1] < entropies[2]
+    assert entropies[2] > 0.95 * 4 * math.log(5)  # tau = 8: nearly uniform
+
+
+def test_resample_actions_split_helper():
+    a = th.tensor([[1.0, 0.0, 0.0, 0.5, 0.5]])
+    out = resample_actions_split(a.repeat(1000, 1), (3, 2), temperature=1.0, generator=th.Generator().manual_seed(0))
+    np.testing.assert_allclose(out[:, :3].sum(-1).numpy(), 1.0, rtol=1e-5)
+    assert (out[:, :3].argmax(-1) == 0).float().mean() > 0.99  # a one-hot stays (nearly) itself at tau 1
+
+
+def test_buffer_memory_for_one_million_spread_transitions_with_both_noises():
+    spec = MultiAgentEnv(make_parallel_env("spread")).agent_spec
+    model = OtherAgentsObservationModel(spec, 0.5, 5.0)
+    buf = MultiAgentReplayBuffer(1_000_000, spec, model)  # np.zeros: pages are only touched when written
+    assert buf.nbytes() < 2 * 1024**3
+    assert buf.nbytes() == 1_000_000 * (4 * (27 * 3 * 2 + 30 + 3 + 1) + 2 * 3 * (54 * 2 + 20))
+
+
+def test_recent_sampling_window():
+    buf, _ = _noisy_buffer(sigma=0.0, n=2000)
+    idx = buf.recent_indices(5000, window=100)
+    assert idx.min() >= 1900 and idx.max() <= 1999
+
+
+def test_bootstrap_is_cut_only_on_termination():
+    model = small_model(learning_starts=0)
+    model.learn(100)
+    buf = model.replay_buffer
+    # 100 steps of speaker_listener from an untrained policy: the 25-step episodes end by truncation
+    assert buf.terminated[: buf.size()].sum() <= 1
+    assert buf.size() == 100
+
+
+# -- frequencies -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n_envs", [1, 3, 16])
+def test_update_to_data_ratio_does_not_depend_on_n_envs(n_envs):
+    env = make_vec_env("speaker_listener", n_envs=n_envs, seed=0)
+    model = small_model(env, learning_starts=500, train_freq=100, gradient_steps=2)
+    model.learn(3000)
+    assert 3000 <= model.num_timesteps < 3000 + n_envs
+    # boundaries 500, 600, ..., 3000 -> 26 rounds of 2 updates
+    assert model._n_updates == 52
+
+
+# -- SB3 conformity ----------------------------------------------------------------------------------------
+def test_save_load_predict_and_continue(tmp_path):
+    model = small_model("reference", use_agent_models=True, other_obs_sigma=0.3)
+    model.learn(300)
+    model.save(tmp_path / "model")
+    model.save_replay_buffer(tmp_path / "buffer")
+    obs = make_vec_env("reference", n_envs=4, seed=3).reset()
+    expected, _ = model.predict(obs, deterministic=True)
+
+    loaded = MADDPG.load(tmp_path / "model")  # no env: the agent spec travels with the model
+    assert th.equal(flat_params(loaded.policy), flat_params(model.policy))
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
+    single = {k: v[0] for k, v in obs.items()}
+    # a single observation (batch of 1 vs 4 can differ in the last float bit of the matmuls)
+    np.testing.assert_allclose(loaded.predict(single, deterministic=True)[0], expected[0], rtol=1e-6, atol=1e-7)
+    for name in ("actor_optimizer", "critic_optimizer", "model_optimizer"):
+        assert getattr(loaded.policy, name).state_dict()["state"], name
+
+    loaded = MADDPG.load(tmp_path / "model", env="reference")
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    np.testing.assert_array_equal(loaded.replay_buffer.observations, model.replay_buffer.observations)
+    np.testing.assert_array_equal(loaded.replay_buffer.obs_noise[0], model.replay_buffer.obs_noise[0])
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 500 and loaded._n_updates == model._n_updates + 2
+    with pytest.raises(ValueError, match="differ from the model"):
+        loaded.set_env("spread")
+
+
+def test_same_seed_gives_identical_runs():
+    def run():
+        model = small_model("spread", seed=3, use_agent_models=True, other_obs_sigma=0.2, other_act_tau=2.0)
+        model.learn(400)
+        return model
+
+    a, b = run(), run()
+    assert th.equal(flat_params(a.policy), flat_params(b.policy))
+    np.testing.assert_array_equal(a.replay_buffer.actions, b.replay_buffer.actions)
+    c = small_model("spread", seed=4)
+    c.learn(400)
+    assert not th.equal(flat_params(a.policy.actors), flat_params(c.policy.actors))
+
+
+def test_callbacks_evaluate_policy_and_progress_bar(tmp_path):
+    model = small_model()
+    eval_env = make_vec_env("speaker_listener", n_envs=5, seed=1)
+    eval_cb = EvalCallback(eval_env, n_eval_episodes=5, eval_freq=100, log_path=str(tmp_path), verbose=0)
+    ckpt_cb = CheckpointCallback(save_freq=150, save_path=str(tmp_path / "ckpt"))
+    model.learn(300, callback=[eval_cb, ckpt_cb], progress_bar=True)
+    data = np.load(tmp_path / "evaluations.npz")
+    assert data["timesteps"].tolist() == [100, 200, 300]
+    assert data["successes"].shape == (3, 5)
+    assert len(glob.glob(str(tmp_path / "ckpt" / "*.zip"))) == 2
+    mean, std = evaluate_policy(model, eval_env, n_eval_episodes=5)
+    assert np.isfinite(mean) and std >= 0
+
+
+def test_tensorboard_tags(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = small_model(tensorboard_log=str(tmp_path), use_agent_models=True, verbose=0)
+    model.learn(500, log_interval=1)
+    (run_dir,) = glob.glob(str(tmp_path / "MADDPG_*"))
+    tags = set(EventAccumulator(run_dir).Reload().Tags()["scalars"])
+    expected = {"rollout/ep_rew_mean", "rollout/success_rate", "time/fps"}
+    for name in ("speaker_0", "listener_0"):
+        expected |= {f"rollout/{name}/ep_rew_mean"}
+        expected |= {f"train/{name}/{k}" for k in ("critic_loss", "actor_loss", "q_mean", "model_loss", "model_kl")}
+    expected |= {"train/speaker_0/model_listener_0/argmax_agreement"}
+    assert expected <= tags, expected - tags
+
+
+def test_local_critics_are_independent_ddpg():
+    model = small_model(critic_inputs="local")
+    assert model.policy.critics[0][0].in_features == 3 + 3
+    assert model.policy.critics[1][0].in_features == 11 + 5
+    model.learn(200)
+
+
+# -- other PettingZoo action spaces ------------------------------------------------------------------------
+class MixedSpacesEnv(ParallelEnv):
+    """Two agents: a bounded Box action and a Discrete one; the reward is -|box - 1| for both."""
+
+    metadata = {"name": "mixed_v0"}
+    possible_agents = ["pusher", "picker"]
+
+    def __init__(self, obs_space=None):
+        self._obs = obs_space or spaces.Box(-1, 1, (2,), np.float32)
+        self._act = {"pusher": spaces.Box(-2.0, 2.0, (1,), np.float32), "picker": spaces.Discrete(3)}
+        self.t = 0
+
+    def observation_space(self, agent):
+        return self._obs
+
+    def action_space(self, agent):
+        return self._act[agent]
+
+    def reset(self, seed=None, options=None):
+        self.t, self.agents = 0, list(self.possible_agents)
+        return {a: np.zeros(2, np.float32) for a in self.agents}, {a: {} for a in self.agents}
+
+    def step(self, actions):
+        assert self._act["pusher"].contains(actions["pusher"]), actions["pusher"]
+        assert self._act["picker"].contains(actions["picker"]), actions["picker"]
+        self.t += 1
+        reward = -abs(float(actions["pusher"][0]) - 1.0)
+        done = self.t >= 5
+        obs = {a: np.full(2, self.t / 5, np.float32) for a in self.agents}
+        out = (
+            obs,
+            {a: reward for a in self.agents},
+            {a: False for a in self.agents},
+            {a: done for a in self.agents},
+            {a: {} for a in self.agents},
+        )
+        if done:
+            self.agents = []
+        return out
+
+
+def test_box_and_discrete_agents():
+    env = DummyVecEnv([lambda: MultiAgentEnv(MixedSpacesEnv())])
+    model = small_model(env, use_agent_models=True)
+    assert model.agent_spec.action_kinds == ("box", "onehot")
+    model.learn(300)
+    actions, _ = model.predict(model.env.reset(), deterministic=False)
+    assert -2.0 <= actions[0, 0] <= 2.0
+    np.testing.assert_allclose(actions[0, 1:].sum(), 1.0, rtol=1e-5)
+
+
+def test_unsupported_observation_space_is_a_clear_error():
+    bad = MixedSpacesEnv(obs_space=spaces.Dict({"x": spaces.Box(-1, 1, (2,))}))
+    with pytest.raises(ValueError, match="only Box observations are supported"):
+        MADDPG("MlpPolicy", bad)
+
+
+def test_relative_paths_are_not_left_behind(tmp_path):
+    os.chdir(tmp_path)
+    model = small_model()
+    model.learn(100)
+    assert os.listdir(tmp_path) == []
