@@ -43,8 +43,14 @@ def fill(task: str, transitions: int, sigma: float, tau: float | None, chunk: in
     for _ in range(transitions // chunk):
         buf.add(obs, obs, actions, np.zeros(chunk), np.zeros(chunk, bool), infos)
     grown = rss_bytes() - before
-    result = {"task": task, "transitions": transitions, "sigma": sigma, "tau": tau,
-              "array_bytes": buf.nbytes(), "rss_growth_bytes": grown}
+    result = {
+        "task": task,
+        "transitions": transitions,
+        "sigma": sigma,
+        "tau": tau,
+        "array_bytes": buf.nbytes(),
+        "rss_growth_bytes": grown,
+    }
     del buf
     return result
 
@@ -62,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
             r = fill(task, args.transitions, sigma, tau)
             rows.append(r)
             noise = "none" if tau is None else f"sigma={sigma}, tau={tau}"
-            print(f"| {task} | {noise} | {r['array_bytes'] / 1e9:.3f} | {r['rss_growth_bytes'] / 1e9:.3f} |", flush=True)
+            print(
+                f"| {task} | {noise} | {r['array_bytes'] / 1e9:.3f} | {r['rss_growth_bytes'] / 1e9:.3f} |", flush=True
+            )
     os.makedirs(RESULTS, exist_ok=True)
     tmp = os.path.join(RESULTS, "memory.json.tmp")
     with open(tmp, "w") as f:

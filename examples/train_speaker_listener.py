@@ -1,6 +1,6 @@
 """Train MADDPG on the thesis's speaker-listener task and report the success rate of the trained agents.
 
-    python examples/train_speaker_listener.py --timesteps 50000
+python examples/train_speaker_listener.py --timesteps 50000
 """
 
 from __future__ import annotations

@@ -162,7 +162,8 @@ def _hand_batch(model: MADDPG, batch: int = 4):
         ).astype(np.float32)
         info = {"agent_rewards": np.array([k + 0.5, -k]), "TimeLimit.truncated": k == 2}
         buf.add(obs, nxt, action, np.array([0.0]), np.array([k >= 2]), [info])
-    return buf._views(np.arange(batch))
+    rows, steps = buf._recent[:batch].T  # the transitions in the order they were stored
+    return buf.transitions(rows, steps)
 
 
 def test_critic_target_on_a_hand_made_batch():
@@ -269,9 +270,10 @@ def test_thesis_code_compat_trains_only_the_first_model():
 
 # -- observation model -------------------------------------------------------------------------------------
 def _noisy_buffer(sigma=0.5, tau=None, redraw=False, n=2000, task="spread"):
+    """n env copies store one step each: rows 0..n-1, step 0."""
     spec = MultiAgentEnv(make_parallel_env(task)).agent_spec
     model = OtherAgentsObservationModel(spec, sigma, tau, per_subspace=not redraw)
-    buf = MultiAgentReplayBuffer(n, spec, model, n_envs=n, seed=0, redraw_noise=redraw)
+    buf = MultiAgentReplayBuffer(2 * n, 25, spec, model, n_envs=n, seed=0, redraw_noise=redraw, recent_window=n)
     rng = np.random.default_rng(1)
     obs = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}
     nxt = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}
@@ -285,30 +287,30 @@ def _noisy_buffer(sigma=0.5, tau=None, redraw=False, n=2000, task="spread"):
 
 def test_observation_noise_statistics_and_views():
     buf, model = _noisy_buffer(sigma=0.5)
-    idx = np.arange(2000)
-    views = buf._views(idx)
-    true_obs = th.as_tensor(buf.observations)
+    idx, step = np.arange(2000), np.zeros(2000, dtype=int)
+    views = buf.transitions(idx, step)
+    true_obs = th.as_tensor(buf.observations[idx, 0])
     for i in range(3):
         own = model.obs_slices[i]
         np.testing.assert_array_equal(views.obs[i][:, own].numpy(), true_obs[:, own].numpy())  # own data exact
         noise = (views.obs[i] - true_obs)[:, model.others_obs_idx[i]].numpy()
         assert abs(noise.mean()) < 0.01
         assert noise.std() == pytest.approx(0.5, rel=0.02)
-        next_noise = (views.next_obs[i] - th.as_tensor(buf.next_observations))[:, model.others_obs_idx[i]].numpy()
+        next_noise = (views.next_obs[i] - th.as_tensor(buf.observations[idx, 1]))[:, model.others_obs_idx[i]].numpy()
         assert next_noise.std() == pytest.approx(0.5, rel=0.02)  # next observations are noisy too
     # drawn once per stored step: sampling again gives the same view; viewers draw independently
-    np.testing.assert_array_equal(buf._views(idx).obs.numpy(), views.obs.numpy())
+    np.testing.assert_array_equal(buf.transitions(idx, step).obs.numpy(), views.obs.numpy())
     shared = model.obs_slices[2]  # agent 2's obs as seen by agents 0 and 1
     assert not np.allclose(views.obs[0][:, shared].numpy(), views.obs[1][:, shared].numpy())
 
 
 def test_thesis_code_compat_redraws_noise_and_keeps_next_obs_exact():
     buf, model = _noisy_buffer(sigma=0.5, tau=2.0, redraw=True)
-    idx = np.arange(100)
-    a, b = buf._views(idx), buf._views(idx)
+    idx, step = np.arange(100), np.zeros(100, dtype=int)
+    a, b = buf.transitions(idx, step), buf.transitions(idx, step)
     assert not np.allclose(a.obs.numpy(), b.obs.numpy())
-    np.testing.assert_array_equal(a.next_obs[0].numpy(), buf.next_observations[idx])
-    assert buf.nbytes() < 2000 * 200 * 4  # nothing but the exact data is stored
+    np.testing.assert_array_equal(a.next_obs[0].numpy(), buf.observations[idx, 1])
+    assert buf.obs_noise is None and buf.observed_actions is None  # nothing but the exact data is stored
     # whole action vector of an agent resampled as one simplex (thesis code): sums to 1 over move + comm
     others = a.actions[0][:, model.others_act_idx[0]].numpy()
     np.testing.assert_allclose(others[:, :10].sum(-1), 1.0, rtol=1e-4)
@@ -327,14 +329,14 @@ def test_action_noise_stays_on_the_simplex_and_entropy_rises_with_tau():
     entropies = []
     for tau in (0.5, 2.0, 8.0):
         buf, model = _noisy_buffer(sigma=0.0, tau=tau)
-        views = buf._views(np.arange(2000))
+        views = buf.transitions(np.arange(2000), np.zeros(2000, dtype=int))
         observed = views.actions[0][:, model.others_act_idx[0]].numpy()
         split = [5, 5, 5, 5]  # agents 1 and 2: move 5, comm 5
         start = 0
         for size in split:
             np.testing.assert_allclose(observed[:, start : start + size].sum(-1), 1.0, atol=2e-3)  # float16
             start += size
-        np.testing.assert_array_equal(views.actions[0][:, :10].numpy(), buf.actions[:, :10])  # own action exact
+        np.testing.assert_array_equal(views.actions[0][:, :10].numpy(), buf.actions[:2000, 0, :10])  # own: exact
         entropies.append(_mean_entropy(observed, split))
     assert entropies[0] < entropies[1] < entropies[2]
     assert entropies[2] > 0.95 * 4 * math.log(5)  # tau = 8: nearly uniform
@@ -350,15 +352,18 @@ def test_resample_actions_split_helper():
 def test_buffer_memory_for_one_million_spread_transitions_with_both_noises():
     spec = MultiAgentEnv(make_parallel_env("spread")).agent_spec
     model = OtherAgentsObservationModel(spec, 0.5, 5.0)
-    buf = MultiAgentReplayBuffer(1_000_000, spec, model)  # np.zeros: pages are only touched when written
+    rows = 1_000_000 // 25
+    buf = MultiAgentReplayBuffer(rows, 25, spec, model)  # np.zeros: pages are only touched when written
     assert buf.nbytes() < 2 * 1024**3
-    assert buf.nbytes() == 1_000_000 * (4 * (27 * 3 * 2 + 30 + 3 + 1) + 2 * 3 * (54 * 2 + 20))
+    exact = rows * (26 * 81 * 4 + 25 * (30 + 3 + 1) * 4 + 8) + 5000 * 2 * 8
+    noise = rows * 3 * (26 * 54 + 25 * 20) * 2
+    assert buf.nbytes() == exact + noise
 
 
 def test_recent_sampling_window():
     buf, _ = _noisy_buffer(sigma=0.0, n=2000)
-    idx = buf.recent_indices(5000, window=100)
-    assert idx.min() >= 1900 and idx.max() <= 1999
+    rows, steps = buf.recent_coords(5000, window=100)
+    assert rows.min() >= 1900 and rows.max() <= 1999 and (steps == 0).all()
 
 
 def test_bootstrap_is_cut_only_on_termination():
@@ -366,8 +371,8 @@ def test_bootstrap_is_cut_only_on_termination():
     model.learn(100)
     buf = model.replay_buffer
     # 100 steps of speaker_listener from an untrained policy: the 25-step episodes end by truncation
-    assert buf.terminated[: buf.size()].sum() <= 1
-    assert buf.size() == 100
+    assert buf.terminated.sum() <= 1
+    assert buf.size() == 100 and buf.n_stored_episodes() == 4
 
 
 # -- frequencies -------------------------------------------------------------------------------------------

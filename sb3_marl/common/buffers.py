@@ -1,13 +1,20 @@
-"""Replay storage of joint transitions with every agent's own noisy view of the others (replay views R_i).
+"""Episodic replay storage (thesis §3.2.1) with every agent's own noisy view of the others (replay views R_i).
 
-The exact joint data is stored once. When the observation model is active, each agent's draws of the other
-agents' observations (noise, float16) and actions (the observed, resampled vectors, float16) are drawn once
-when a step is stored, next observations included (thesis §3.1), so one agent always sees the same
-noisy version of a stored step. A 1M-transition ``spread`` buffer with both noises takes about 1.55 GB.
+Transitions are stored along (episode, time) axes, zero-padded to the maximum episode length; episodes are
+evicted first-in first-out. One storage serves both algorithms: uniform transitions (MADDPG), uniform whole
+episodes (Rec-MADDPG) and transitions from the most recent ``p`` steps (agent models, Algorithm 4).
+
+Observations are stored once per step: ``obs[e, t]`` is the observation at step ``t`` of episode ``e`` and
+``obs[e, length]`` the final next observation, so the next observation of step ``t`` is ``obs[e, t + 1]``. When
+the observation model is active, each agent's draws of the other agents' observations (noise, float16) and
+actions (the observed, resampled vectors, float16) are drawn once when a step is stored (thesis §3.1), so an
+agent always sees the same noisy version of a step, as observation of one transition and as next observation
+of the one before.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -19,95 +26,142 @@ from sb3_marl.common.observation_model import OtherAgentsObservationModel
 
 
 class MultiAgentSamples(NamedTuple):
-    """A batch of transitions as seen by every agent.
+    """Transitions (MADDPG) or whole episodes (Rec-MADDPG) as seen by every agent.
 
-    ``obs[i]`` is agent i's view of the joint observation ``(batch, joint_obs_dim)``: its own part exact, the
-    others' through its observation model; the same for ``next_obs`` and ``actions``.
+    ``obs[i]`` is agent i's view of the joint observation: its own part exact, the others' through its
+    observation model; the same for ``next_obs`` and ``actions``. Transitions: ``(n, B, dim)``; episodes:
+    ``(n, B, L, dim)`` with ``mask`` ``(B, L)`` (1 on valid steps, 0 on padding).
     """
 
-    obs: th.Tensor  # (n_agents, batch, joint_obs_dim)
-    actions: th.Tensor  # (n_agents, batch, joint_action_dim)
-    next_obs: th.Tensor  # (n_agents, batch, joint_obs_dim)
-    rewards: th.Tensor  # (batch, n_agents): each agent's own reward
-    terminated: th.Tensor  # (batch, 1): 1 only on success, never on the time limit
+    obs: th.Tensor
+    actions: th.Tensor
+    next_obs: th.Tensor
+    rewards: th.Tensor  # (B, n) or (B, L, n): each agent's own reward
+    terminated: th.Tensor  # (B, 1) or (B, L, 1): 1 only on success, never on the time limit
+    mask: th.Tensor | None = None  # (B, L, 1) for episodes
 
 
 class MultiAgentReplayBuffer(BaseBuffer):
-    """FIFO replay of joint transitions, ``buffer_size`` transitions in all (over every env copy).
+    """FIFO episodic replay of joint transitions.
 
-    :param buffer_size: capacity in transitions
+    :param n_episodes: capacity in episodes
+    :param max_episode_steps: the time axis; a longer episode continues in a new row (its hidden-state history
+        restarts there)
     :param agent_spec: the agents
     :param observation_model: the other-agent observation model of every agent's view
     :param device: torch device of the samples
-    :param n_envs: number of env copies adding at once
+    :param n_envs: number of env copies adding at once (may change between ``add`` calls of a resumed run)
     :param seed: seed of the generator of the stored noise and of the sampling
     :param redraw_noise: the thesis code's semantics: observation noise redrawn at every sample on the current
         observations only (next observations exact), action noise too; nothing is stored
+    :param recent_window: how many of the most recent transitions :meth:`sample_recent` can reach
     """
 
     def __init__(
         self,
-        buffer_size: int,
+        n_episodes: int,
+        max_episode_steps: int,
         agent_spec: AgentSpec,
         observation_model: OtherAgentsObservationModel,
         device: th.device | str = "cpu",
         n_envs: int = 1,
         seed: int | None = None,
         redraw_noise: bool = False,
+        recent_window: int = 5000,
     ) -> None:
-        # BaseBuffer's spaces are unused: the layout comes from the agent spec.
-        self.buffer_size = int(buffer_size)
-        if self.buffer_size < n_envs:
-            raise ValueError(f"buffer_size ({buffer_size}) must be at least n_envs ({n_envs})")
+        if n_episodes < 2 * n_envs:
+            raise ValueError(
+                f"the replay buffer must hold at least 2 x n_envs = {2 * n_envs} episodes, got {n_episodes}"
+            )
+        self.n_episodes = int(n_episodes)
+        self.max_episode_steps = int(max_episode_steps)
+        self.buffer_size = self.n_episodes * self.max_episode_steps
         self.spec = agent_spec
         self.model = observation_model
-        self.device = th.device(device) if isinstance(device, str) and device != "auto" else th.device("cpu")
+        self.device = th.device(device) if not (isinstance(device, str) and device == "auto") else th.device("cpu")
         self.n_envs = n_envs
         self.redraw_noise = redraw_noise
-        self.pos = 0
-        self.full = False
-        self.n_added = 0
         self.rng = np.random.default_rng(seed)
         n, jo, ja = agent_spec.n_agents, agent_spec.joint_obs_dim, agent_spec.joint_action_dim
-        self.observations = np.zeros((self.buffer_size, jo), dtype=np.float32)
-        self.next_observations = np.zeros((self.buffer_size, jo), dtype=np.float32)
-        self.actions = np.zeros((self.buffer_size, ja), dtype=np.float32)
-        self.rewards = np.zeros((self.buffer_size, n), dtype=np.float32)
-        self.terminated = np.zeros((self.buffer_size,), dtype=np.float32)
+        e, t = self.n_episodes, self.max_episode_steps
+        self.observations = np.zeros((e, t + 1, jo), dtype=np.float32)
+        self.actions = np.zeros((e, t, ja), dtype=np.float32)
+        self.rewards = np.zeros((e, t, n), dtype=np.float32)
+        self.terminated = np.zeros((e, t), dtype=np.float32)
+        self.lengths = np.zeros(e, dtype=np.int64)
         store = observation_model.active and not redraw_noise
         self.stores_obs_noise = store and observation_model.obs_noise
         self.stores_act_noise = store and observation_model.act_noise
         self.obs_noise = (
-            [np.zeros((self.buffer_size, len(idx)), dtype=np.float16) for idx in observation_model.others_obs_idx]
-            if self.stores_obs_noise
-            else None
-        )
-        self.next_obs_noise = (
-            [np.zeros((self.buffer_size, len(idx)), dtype=np.float16) for idx in observation_model.others_obs_idx]
+            [np.zeros((e, t + 1, len(idx)), dtype=np.float16) for idx in observation_model.others_obs_idx]
             if self.stores_obs_noise
             else None
         )
         self.observed_actions = (
-            [np.zeros((self.buffer_size, len(idx)), dtype=np.float16) for idx in observation_model.others_act_idx]
+            [np.zeros((e, t, len(idx)), dtype=np.float16) for idx in observation_model.others_act_idx]
             if self.stores_act_noise
             else None
         )
+        # The most recent transitions as (episode row, step) in a ring, for the agent models.
+        self.recent_window = int(recent_window)
+        self._recent = np.zeros((self.recent_window, 2), dtype=np.int64)
+        self._recent_pos = 0
+        self.n_added = 0
+        self.pos = 0  # next row to allocate
+        self.full = False
+        self._env_rows = np.zeros(0, dtype=np.int64)  # row of each env's running episode
+        self._env_steps = np.zeros(0, dtype=np.int64)
+        self._ensure_envs(n_envs)
 
-    # -- storing ---------------------------------------------------------------------------------------
+    # -- bookkeeping -----------------------------------------------------------------------------------
+    def _allocate_row(self) -> int:
+        """The next row in FIFO order, skipping rows of episodes still running (their envs keep writing)."""
+        running = set(self._env_rows.tolist())
+        while True:
+            row = self.pos
+            self.pos = (self.pos + 1) % self.n_episodes
+            if self.pos == 0:
+                self.full = True
+            if row not in running:
+                break
+        self.lengths[row] = 0  # evicts the oldest episode
+        return row
+
+    def _ensure_envs(self, n_envs: int) -> None:
+        if len(self._env_rows) == n_envs:
+            return
+        # A different number of envs (e.g. a model loaded onto another VecEnv): running episodes are closed.
+        self._env_rows = np.full(n_envs, -1, dtype=np.int64)
+        self._env_rows[:] = [self._allocate_row() for _ in range(n_envs)]
+        self._env_steps = np.zeros(n_envs, dtype=np.int64)
+        self.n_envs = n_envs
+
     def size(self) -> int:
-        return self.buffer_size if self.full else self.pos
+        """Stored transitions."""
+        return int(self.lengths.sum())
+
+    def n_stored_episodes(self) -> int:
+        return int((self.lengths > 0).sum())
 
     def reset(self) -> None:
-        self.pos, self.full, self.n_added = 0, False, 0
+        self.lengths[:] = 0
+        self.pos, self.full, self.n_added, self._recent_pos = 0, False, 0, 0
+        self._env_rows = np.zeros(0, dtype=np.int64)
+        self._ensure_envs(self.n_envs)
 
     def nbytes(self) -> int:
-        arrays = [self.observations, self.next_observations, self.actions, self.rewards, self.terminated]
-        for group in (self.obs_noise, self.next_obs_noise, self.observed_actions):
+        arrays = [self.observations, self.actions, self.rewards, self.terminated, self.lengths, self._recent]
+        for group in (self.obs_noise, self.observed_actions):
             arrays.extend(group or [])
         return int(sum(a.nbytes for a in arrays))
 
     def joint_obs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([np.asarray(obs[name], dtype=np.float32) for name in self.spec.names], axis=-1)
+
+    # -- storing ---------------------------------------------------------------------------------------
+    def _draw_obs_noise(self, rows: np.ndarray, steps: np.ndarray) -> None:
+        for i in range(self.spec.n_agents):
+            self.obs_noise[i][rows, steps] = self.model.others_obs_noise(self.rng, len(rows), i)
 
     def add(
         self,
@@ -118,81 +172,163 @@ class MultiAgentReplayBuffer(BaseBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """Store one vector step: ``n_envs`` transitions (SB3's ``ReplayBuffer.add`` signature)."""
-        joint_obs = self.joint_obs(obs).reshape(self.n_envs, -1)
-        joint_next = self.joint_obs(next_obs).reshape(self.n_envs, -1)
-        action = np.asarray(action, dtype=np.float32).reshape(self.n_envs, -1)
+        """Store one vector step: one transition per env copy (SB3's ``ReplayBuffer.add`` signature).
+
+        ``next_obs`` holds the terminal observation of the envs whose episode ended.
+        """
+        action = np.asarray(action, dtype=np.float32)
+        n_envs = action.shape[0]
+        self._ensure_envs(n_envs)
+        joint_obs = self.joint_obs(obs).reshape(n_envs, -1)
+        joint_next = self.joint_obs(next_obs).reshape(n_envs, -1)
+        action = action.reshape(n_envs, -1)
+        reward = np.asarray(reward, dtype=np.float32).reshape(-1)
         agent_rewards = np.stack(
             [
-                np.asarray(info.get("agent_rewards", np.full(self.spec.n_agents, r)), dtype=np.float32)
-                for info, r in zip(infos, np.asarray(reward).reshape(-1))
+                np.asarray(info["agent_rewards"], dtype=np.float32)
+                if "agent_rewards" in info
+                else np.full(self.spec.n_agents, r, np.float32)
+                for info, r in zip(infos, reward)
             ]
         )
         # Bootstrapping is cut only on termination (success), never on the time limit.
-        timeouts = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
-        terminated = np.asarray(done, dtype=bool).reshape(-1) & ~timeouts
+        timeouts = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos])
+        done = np.asarray(done, dtype=bool).reshape(-1)
+        terminated = done & ~timeouts
 
-        rows = (self.pos + np.arange(self.n_envs)) % self.buffer_size
-        self.observations[rows] = joint_obs
-        self.next_observations[rows] = joint_next
-        self.actions[rows] = action
-        self.rewards[rows] = agent_rewards
-        self.terminated[rows] = terminated
-        for i in range(self.spec.n_agents):
+        rows, steps = self._env_rows.copy(), self._env_steps.copy()
+        starts = steps == 0
+        if starts.any():
+            self.observations[rows[starts], 0] = joint_obs[starts]
             if self.stores_obs_noise:
-                self.obs_noise[i][rows] = self.model.others_obs_noise(self.rng, self.n_envs, i)
-                self.next_obs_noise[i][rows] = self.model.others_obs_noise(self.rng, self.n_envs, i)
-            if self.stores_act_noise:
-                self.observed_actions[i][rows] = self.model.observed_others_actions(self.rng, action, i)
-        self.n_added += self.n_envs
-        new_pos = self.pos + self.n_envs
-        if new_pos >= self.buffer_size:
-            self.full = True
-        self.pos = new_pos % self.buffer_size
+                self._draw_obs_noise(rows[starts], steps[starts])
+        self.observations[rows, steps + 1] = joint_next
+        if self.stores_obs_noise:
+            self._draw_obs_noise(rows, steps + 1)
+        self.actions[rows, steps] = action
+        self.rewards[rows, steps] = agent_rewards
+        self.terminated[rows, steps] = terminated
+        if self.stores_act_noise:
+            for i in range(self.spec.n_agents):
+                self.observed_actions[i][rows, steps] = self.model.observed_others_actions(self.rng, action, i)
+        self.lengths[rows] = steps + 1
+        ring = (self._recent_pos + np.arange(n_envs)) % self.recent_window
+        self._recent[ring, 0], self._recent[ring, 1] = rows, steps
+        self._recent_pos = int((self._recent_pos + n_envs) % self.recent_window)
+        self.n_added += n_envs
+
+        self._env_steps = steps + 1
+        for k in np.flatnonzero(done | (self._env_steps >= self.max_episode_steps)):
+            self._env_rows[k] = -1
+            self._env_rows[k] = self._allocate_row()
+            self._env_steps[k] = 0
 
     # -- sampling --------------------------------------------------------------------------------------
-    def sample(self, batch_size: int, env: Any = None) -> MultiAgentSamples:
-        """Uniform transitions (with replacement), each agent's view."""
-        upper = self.size()
-        if upper == 0:
+    def _transition_coords(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        lengths = self.lengths
+        total = int(lengths.sum())
+        if total == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        return self._views(self.rng.integers(0, upper, size=batch_size))
+        flat = self.rng.integers(0, total, size=batch_size)
+        ends = np.cumsum(lengths)
+        rows = np.searchsorted(ends, flat, side="right")
+        steps = flat - (ends[rows] - lengths[rows])
+        return rows, steps
 
-    def recent_indices(self, batch_size: int, window: int) -> np.ndarray:
-        """Indices of transitions drawn uniformly from the most recent ``window`` stored ones."""
-        size = self.size()
-        window = min(int(window), size)
-        back = self.rng.integers(1, window + 1, size=batch_size)
-        return (self.pos - back) % self.buffer_size
+    def sample(self, batch_size: int, env: Any = None) -> MultiAgentSamples:
+        """Uniform transitions (with replacement), each agent's view (MADDPG)."""
+        return self.transitions(*self._transition_coords(batch_size))
+
+    def recent_coords(self, batch_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+        """(row, step) of transitions drawn uniformly from the most recent ``window`` stored ones."""
+        reach = min(int(window), self.recent_window, self.n_added)
+        if reach == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        back = self.rng.integers(1, reach + 1, size=batch_size)
+        coords = self._recent[(self._recent_pos - back) % self.recent_window]
+        return coords[:, 0], coords[:, 1]
 
     def sample_recent(self, batch_size: int, window: int) -> MultiAgentSamples:
-        """Transitions from the most recent ``window`` ones (agent-model training, Algorithm 4)."""
-        return self._views(self.recent_indices(batch_size, window))
+        """Transitions from the most recent ``window`` ones (agent-model training, Algorithm 4 / eq 3.7)."""
+        return self.transitions(*self.recent_coords(batch_size, window))
 
-    def _views(self, idx: np.ndarray) -> MultiAgentSamples:
-        n = self.spec.n_agents
-        obs = np.repeat(self.observations[idx][None], n, axis=0)
-        next_obs = np.repeat(self.next_observations[idx][None], n, axis=0)
-        actions = np.repeat(self.actions[idx][None], n, axis=0)
-        model = self.model
+    def sample_episodes(self, batch_size: int) -> MultiAgentSamples:
+        """Uniform whole episodes (with replacement), each agent's view, padded to the longest one (Rec-MADDPG)."""
+        stored = np.flatnonzero(self.lengths > 0)
+        if len(stored) == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        return self.episodes(stored[self.rng.integers(0, len(stored), size=batch_size)])
+
+    def _obs_views(self, obs: np.ndarray, noise_of: Any, redraw: bool) -> np.ndarray:
+        """``(n, *obs.shape)``: every agent's view of ``obs``; ``noise_of(i)`` gives viewer i's stored noise."""
+        n, model = self.spec.n_agents, self.model
+        views = np.repeat(obs[None], n, axis=0)
         for i in range(n):
-            o_idx, a_idx = model.others_obs_idx[i], model.others_act_idx[i]
+            idx = model.others_obs_idx[i]
             if self.stores_obs_noise:
-                obs[i][:, o_idx] += self.obs_noise[i][idx].astype(np.float32)
-                next_obs[i][:, o_idx] += self.next_obs_noise[i][idx].astype(np.float32)
-            elif self.redraw_noise and model.obs_noise:
-                obs[i][:, o_idx] += model.others_obs_noise(self.rng, len(idx), i).astype(np.float32)
+                views[i][..., idx] += noise_of(i).astype(np.float32)
+            elif redraw and model.obs_noise:
+                flat = views[i].reshape(-1, views.shape[-1])
+                flat[:, idx] += model.others_obs_noise(self.rng, flat.shape[0], i).astype(np.float32)
+        return views
+
+    def _action_views(self, actions: np.ndarray, stored_of: Any) -> np.ndarray:
+        n, model = self.spec.n_agents, self.model
+        views = np.repeat(actions[None], n, axis=0)
+        for i in range(n):
+            idx = model.others_act_idx[i]
             if self.stores_act_noise:
-                actions[i][:, a_idx] = self.observed_actions[i][idx].astype(np.float32)
+                views[i][..., idx] = stored_of(i).astype(np.float32)
             elif self.redraw_noise and model.act_noise:
-                actions[i][:, a_idx] = model.observed_others_actions(self.rng, actions[i], i).astype(np.float32)
+                flat = views[i].reshape(-1, views.shape[-1])
+                flat[:, idx] = model.observed_others_actions(self.rng, flat, i).astype(np.float32)
+        return views
+
+    def transitions(self, rows: np.ndarray, steps: np.ndarray) -> MultiAgentSamples:
+        """The transitions at (row, step), each agent's view."""
+        obs = self._obs_views(self.observations[rows, steps], lambda i: self.obs_noise[i][rows, steps], True)
+        next_obs = self._obs_views(
+            self.observations[rows, steps + 1], lambda i: self.obs_noise[i][rows, steps + 1], False
+        )
+        actions = self._action_views(self.actions[rows, steps], lambda i: self.observed_actions[i][rows, steps])
         return MultiAgentSamples(
             obs=self.to_torch(obs),
             actions=self.to_torch(actions),
             next_obs=self.to_torch(next_obs),
-            rewards=self.to_torch(self.rewards[idx]),
-            terminated=self.to_torch(self.terminated[idx][:, None]),
+            rewards=self.to_torch(self.rewards[rows, steps]),
+            terminated=self.to_torch(self.terminated[rows, steps][:, None]),
+        )
+
+    def episodes(self, rows: np.ndarray) -> MultiAgentSamples:
+        """Whole episodes of the given rows, padded to the longest of them; padded steps are zero, mask 0."""
+        length = int(self.lengths[rows].max())
+        mask = (np.arange(length)[None, :] < self.lengths[rows][:, None]).astype(np.float32)
+        all_obs = self.observations[rows, : length + 1]
+        if self.redraw_noise:
+            obs = self._obs_views(all_obs[:, :length], None, True)
+            next_obs = np.repeat(all_obs[None, :, 1:], self.spec.n_agents, axis=0)  # next observations exact
+        else:
+            views = self._obs_views(all_obs, lambda i: self.obs_noise[i][rows, : length + 1], False)
+            obs, next_obs = views[:, :, :length], views[:, :, 1:]
+        actions = self._action_views(self.actions[rows, :length], lambda i: self.observed_actions[i][rows, :length])
+        # Rows hold the previous occupant's data beyond their length: zero the padding.
+        pad = mask[None, :, :, None] == 0
+        obs, next_obs, actions = np.where(pad, 0.0, obs), np.where(pad, 0.0, next_obs), np.where(pad, 0.0, actions)
+        rewards = np.where(pad[0], 0.0, self.rewards[rows, :length])
+        terminated = self.terminated[rows, :length] * mask
+        return MultiAgentSamples(
+            obs=self.to_torch(obs.astype(np.float32)),
+            actions=self.to_torch(actions.astype(np.float32)),
+            next_obs=self.to_torch(next_obs.astype(np.float32)),
+            rewards=self.to_torch(rewards.astype(np.float32)),
+            terminated=self.to_torch(terminated[..., None]),
+            mask=self.to_torch(mask[..., None]),
         )
 
     def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> MultiAgentSamples:
-        return self._views(batch_inds)
+        return self.episodes(batch_inds)
+
+
+def episodes_for_transitions(buffer_size: int, max_episode_steps: int) -> int:
+    """Rows needed to hold ``buffer_size`` transitions of full-length episodes."""
+    return max(1, math.ceil(buffer_size / max_episode_steps))

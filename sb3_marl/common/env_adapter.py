@@ -52,6 +52,8 @@ class MultiAgentEnv(gym.Env):
         self._env_spaces = {name: env.action_space(name) for name in spec.names}
         self.render_mode = getattr(env, "render_mode", None)
         self.metadata = dict(getattr(env, "metadata", {}))
+        #: the episode length limit where the env has one (mpe2's ``max_cycles``), else None
+        self.max_episode_steps: int | None = getattr(getattr(env, "unwrapped", env), "max_cycles", None)
         self._episode_returns = np.zeros(spec.n_agents)
         self._last_obs: OrderedDict[str, np.ndarray] | None = None
 
@@ -238,6 +240,13 @@ def _monitor_keywords(env: MultiAgentEnv) -> tuple[str, ...]:
     """Monitor columns: success where the task reports it."""
     unwrapped = getattr(env.parallel_env, "unwrapped", env.parallel_env)
     return ("is_success",) if hasattr(getattr(unwrapped, "scenario", None), "is_success") else ()
+
+
+def get_max_episode_steps(env: gym.Env | VecEnv) -> int | None:
+    """The episode length limit of a (vectorized, wrapped) :class:`MultiAgentEnv`, if it has one."""
+    if isinstance(env, VecEnv):
+        return env.get_attr("max_episode_steps", indices=[0])[0]
+    return getattr(env.unwrapped, "max_episode_steps", None)
 
 
 def get_agent_spec(env: gym.Env | VecEnv) -> AgentSpec:

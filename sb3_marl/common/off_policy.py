@@ -25,14 +25,14 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFr
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_marl.common.agents import BOX, AgentSpec
-from sb3_marl.common.buffers import MultiAgentSamples
+from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples
 from sb3_marl.common.distributions import (
     argmax_agreement_split,
     categorical_entropy_split,
     categorical_kl_split,
     relaxed_log_prob_split,
 )
-from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, make_vec_env
+from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, get_max_episode_steps, make_vec_env
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
 from sb3_marl.common.policies import CRITIC_INPUTS, MultiAgentPolicy
 
@@ -57,8 +57,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     policy: MultiAgentPolicy
-    #: the length of an episode in the thesis tasks (the agent-model window of the thesis code counts episodes)
-    max_episode_steps = 25
+    #: episode length used when the env does not tell its own (mpe2's default ``max_cycles``)
+    default_max_episode_steps = 25
 
     def __init__(
         self,
@@ -131,6 +131,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         if env is not None:
             env = self._wrap_env(env, verbose)
             self.agent_spec: AgentSpec = get_agent_spec(env)
+            #: the time axis of the episodic replay storage
+            self.max_episode_steps = int(get_max_episode_steps(env) or self.default_max_episode_steps)
 
         self.critic_learning_rate = critic_learning_rate
         self.gumbel_temperature = gumbel_temperature
@@ -175,7 +177,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
     @classmethod
     def default_learning_starts(cls, batch_size: int) -> int:
         """openai/maddpg trains once the buffer holds ``batch_size x 25`` transitions."""
-        return batch_size * cls.max_episode_steps
+        return batch_size * cls.default_max_episode_steps
 
     # -- environments ----------------------------------------------------------------------------------
     @staticmethod
@@ -203,8 +205,22 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         super().set_env(env, force_reset=force_reset)
 
     # -- model -----------------------------------------------------------------------------------------
-    def _make_replay_buffer(self) -> Any:
+    def _buffer_episodes(self) -> int:
+        """Rows (episodes) of the replay storage for ``buffer_size``."""
         raise NotImplementedError
+
+    def _make_replay_buffer(self) -> MultiAgentReplayBuffer:
+        return MultiAgentReplayBuffer(
+            self._buffer_episodes(),
+            self.max_episode_steps,
+            self.agent_spec,
+            self.observation_model,
+            device=self.device,
+            n_envs=self.n_envs,
+            seed=self.seed,
+            redraw_noise=self.thesis_code_compat,
+            recent_window=self._model_window(),
+        )
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples
+from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples, episodes_for_transitions
 from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm
 from sb3_marl.maddpg.policies import MlpPolicy
 
@@ -54,16 +54,13 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "Mlp": MlpPolicy}
     replay_buffer: MultiAgentReplayBuffer
 
-    def _make_replay_buffer(self) -> MultiAgentReplayBuffer:
-        return MultiAgentReplayBuffer(
-            self.buffer_size,
-            self.agent_spec,
-            self.observation_model,
-            device=self.device,
-            n_envs=self.n_envs,
-            seed=self.seed,
-            redraw_noise=self.thesis_code_compat,
-        )
+    def _buffer_episodes(self) -> int:
+        # buffer_size counts transitions: enough rows for that many steps of full-length episodes.
+        return episodes_for_transitions(self.buffer_size, self.max_episode_steps)
+
+    def _sample_batch(self, batch_size: int) -> MultiAgentSamples:
+        """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i))."""
+        return self.replay_buffer.sample(batch_size)
 
     def learn(
         self,
@@ -132,7 +129,7 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         return {"actor_loss": losses}
 
     def _update(self, batch_size: int) -> dict[str, float]:
-        batch = self.replay_buffer.sample(batch_size)
+        batch = self._sample_batch(batch_size)
         # Algorithm 2/3 order: critic, then actor (the thesis code: actor first).
         if self.thesis_code_compat:
             results = {**self._actor_step(batch), **self._critic_step(batch)}

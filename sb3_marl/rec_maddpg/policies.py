@@ -1,0 +1,96 @@
+"""Rec-MADDPG policies: feedforward actors, recurrent critics with a learned initial state (thesis §3.2.2)."""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+
+from sb3_marl.common.policies import MultiAgentPolicy
+
+
+class RecurrentCritic(nn.Module):
+    """``Q_i(o_t, a_t, h_{t-1})`` (eq 3.1): Linear(64)-ReLU -> LSTM(64) -> Linear(1), learned initial (h0, c0).
+
+    :param input_dim: size of the joint observation + joint action of the critic's view
+    :param hidden_dim: units of the input layer and of the LSTM (thesis: 64)
+    """
+
+    def __init__(self, input_dim: int, hidden_dim: int = 64) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.encoder = nn.Sequential(nn.Linear(input_dim, hidden_dim), nn.ReLU())
+        self.lstm = nn.LSTM(hidden_dim, hidden_dim, batch_first=True)
+        self.head = nn.Linear(hidden_dim, 1)
+        # The thesis found zero initial states much worse than learned ones.
+        self.h0 = nn.Parameter(th.zeros(hidden_dim))
+        self.c0 = nn.Parameter(th.zeros(hidden_dim))
+
+    def initial_state(self, batch_shape: tuple[int, ...]) -> tuple[th.Tensor, th.Tensor]:
+        shape = (*batch_shape, self.hidden_dim)
+        return self.h0.expand(shape), self.c0.expand(shape)
+
+    def sequence(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Run over whole episodes ``x`` ``(B, L, in)`` from the learned initial state.
+
+        :return: ``Q`` ``(B, L, 1)`` and the hidden outputs ``h_1..h_L`` ``(B, L, H)``
+        """
+        h0, c0 = self.initial_state((1, x.shape[0]))
+        out, _ = self.lstm(self.encoder(x), (h0.contiguous(), c0.contiguous()))
+        return self.head(out), out
+
+    def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """All LSTM states along episodes ``x`` ``(B, L, in)``: ``h``, ``c`` ``(B, L + 1, H)``, index 0 the initial
+        state and index t the state after step t. No gradient (targets and branched actor losses only)."""
+        with th.no_grad():
+            z = self.encoder(x)
+            _, h_seq = self.sequence(x)
+            h0, c0 = self.initial_state((x.shape[0],))
+            h_prev = th.cat([h0[:, None], h_seq[:, :-1]], dim=1)
+            # nn.LSTM returns no cell states: recompute the gates of every step at once from the known h_{t-1},
+            # then the cell recurrence c_t = f_t c_{t-1} + i_t g_t (elementwise) along time.
+            gates = z @ self.lstm.weight_ih_l0.T + self.lstm.bias_ih_l0 + h_prev @ self.lstm.weight_hh_l0.T
+            gates = gates + self.lstm.bias_hh_l0
+            i, f, g, _ = gates.chunk(4, dim=-1)
+            i, f, g = th.sigmoid(i), th.sigmoid(f), th.tanh(g)
+            cells = [c0]
+            for t in range(x.shape[1]):
+                cells.append(f[:, t] * cells[-1] + i[:, t] * g[:, t])
+            c_all = th.stack(cells, dim=1)
+            h_all = th.cat([h0[:, None], h_seq], dim=1)
+        return h_all, c_all
+
+    def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """One step from ``(h, c)`` for inputs ``x`` with any leading shape (e.g. every (b, t) at once).
+
+        :return: ``Q`` ``(..., 1)``, the new ``h`` and ``c``
+        """
+        z = self.encoder(x)
+        gates = (
+            z @ self.lstm.weight_ih_l0.T + self.lstm.bias_ih_l0 + h @ self.lstm.weight_hh_l0.T + self.lstm.bias_hh_l0
+        )
+        i, f, g, o = gates.chunk(4, dim=-1)
+        c_new = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
+        h_new = th.sigmoid(o) * th.tanh(c_new)
+        return self.head(h_new), h_new, c_new
+
+
+class MlpLstmPolicy(MultiAgentPolicy):
+    """Per agent an MLP actor ``mu_i(o_i)`` and a recurrent centralized critic (:class:`RecurrentCritic`).
+
+    ``net_arch`` gives the actors' and agent models' hidden layers; ``lstm_hidden_size`` the critic's width.
+    """
+
+    def __init__(self, *args, lstm_hidden_size: int = 64, **kwargs) -> None:
+        self.lstm_hidden_size = lstm_hidden_size
+        super().__init__(*args, **kwargs)
+
+    def make_critic(self, i: int) -> nn.Module:
+        return RecurrentCritic(self.critic_input_dim(i), self.lstm_hidden_size)
+
+    def _get_constructor_parameters(self) -> dict:
+        data = super()._get_constructor_parameters()
+        data["lstm_hidden_size"] = self.lstm_hidden_size
+        return data
+
+
+__all__ = ["MlpLstmPolicy", "RecurrentCritic"]
