@@ -1,9 +1,10 @@
-"""Replay-buffer memory: a full 1M-transition buffer for each thesis task, with and without both noises.
+"""Replay-buffer memory of each thesis task, with and without both noises, at both algorithms' defaults:
+MADDPG 1M transitions (40,000 episode rows of 25 steps) and Rec-MADDPG 50,000 episodes.
 
-    python benchmarks/memory.py [--transitions 1000000]
+    python benchmarks/memory.py
 
-Fills the buffer for real (so every page is touched) and reports the bytes of its arrays and the growth of
-the process's resident memory. Writes benchmarks/results/memory.json.
+Fills every row with full 25-step episodes (so every page is touched) and reports the bytes of the buffer's
+arrays and the growth of the process's resident memory. Writes benchmarks/results/memory.json.
 """
 
 from __future__ import annotations
@@ -29,27 +30,27 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * resource.getpagesize()
 
 
-def fill(task: str, transitions: int, sigma: float, tau: float | None, chunk: int = 50_000) -> dict:
+def fill(task: str, episodes: int, sigma: float, tau: float | None, chunk: int = 1000) -> dict:
+    """Fill ``episodes`` rows with full 25-step episodes from ``chunk`` env copies at a time."""
     spec = MultiAgentEnv(make_parallel_env(task)).agent_spec
     before = rss_bytes()
-    model = OtherAgentsObservationModel(spec, sigma, tau)
-    buf = MultiAgentReplayBuffer(transitions, spec, model, n_envs=chunk, seed=0)
+    buf = MultiAgentReplayBuffer(episodes, 25, spec, OtherAgentsObservationModel(spec, sigma, tau), n_envs=chunk)
     rng = np.random.default_rng(0)
     obs = {n: rng.normal(size=(chunk, d)).astype(np.float32) for n, d in zip(spec.names, spec.obs_dims)}
     actions = np.concatenate(
         [rng.dirichlet(np.ones(s), size=chunk) for split in spec.action_splits for s in split], axis=1
     ).astype(np.float32)
     infos = [{"agent_rewards": np.zeros(spec.n_agents)}] * chunk
-    for _ in range(transitions // chunk):
-        buf.add(obs, obs, actions, np.zeros(chunk), np.zeros(chunk, bool), infos)
-    grown = rss_bytes() - before
+    for step in range(episodes // chunk * 25):
+        buf.add(obs, obs, actions, np.zeros(chunk), np.full(chunk, step % 25 == 24), infos)
     result = {
         "task": task,
-        "transitions": transitions,
+        "episodes": episodes,
+        "transitions": buf.size(),
         "sigma": sigma,
         "tau": tau,
         "array_bytes": buf.nbytes(),
-        "rss_growth_bytes": grown,
+        "rss_growth_bytes": rss_bytes() - before,
     }
     del buf
     return result
@@ -57,20 +58,23 @@ def fill(task: str, transitions: int, sigma: float, tau: float | None, chunk: in
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--transitions", type=int, default=1_000_000)
-    args = parser.parse_args(argv)
+    parser.parse_args(argv)
     rows = []
     print(f"machine: {platform.platform()}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    print("| task | noise | arrays (GB) | resident growth (GB) |")
-    print("|---|---|---|---|")
-    for task in ("speaker_listener", "reference", "spread"):
-        for sigma, tau in ((0.0, None), (0.5, 5.0)):
-            r = fill(task, args.transitions, sigma, tau)
-            rows.append(r)
-            noise = "none" if tau is None else f"sigma={sigma}, tau={tau}"
-            print(
-                f"| {task} | {noise} | {r['array_bytes'] / 1e9:.3f} | {r['rss_growth_bytes'] / 1e9:.3f} |", flush=True
-            )
+    print("| buffer | task | noise | transitions held | arrays (GB) | resident growth (GB) |")
+    print("|---|---|---|---|---|---|")
+    for label, episodes in (("MADDPG 1M transitions", 40_000), ("Rec-MADDPG 50k episodes", 50_000)):
+        for task in ("speaker_listener", "reference", "spread"):
+            for sigma, tau in ((0.0, None), (0.5, 5.0)):
+                r = fill(task, episodes, sigma, tau)
+                r["buffer"] = label
+                rows.append(r)
+                noise = "none" if tau is None else f"sigma={sigma}, tau={tau}"
+                print(
+                    f"| {label} | {task} | {noise} | {r['transitions']:,} | {r['array_bytes'] / 1e9:.3f} | "
+                    f"{r['rss_growth_bytes'] / 1e9:.3f} |",
+                    flush=True,
+                )
     os.makedirs(RESULTS, exist_ok=True)
     tmp = os.path.join(RESULTS, "memory.json.tmp")
     with open(tmp, "w") as f:

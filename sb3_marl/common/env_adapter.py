@@ -7,6 +7,7 @@ Per-agent rewards travel in ``info["agent_rewards"]``, so every agent's critic c
 
 from __future__ import annotations
 
+import copy
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
@@ -158,6 +159,19 @@ class MultiAgentEnv(gym.Env):
                 info["is_success"] = bool(any(bool(s) for s in successes if s is not None))
             info["agent_returns"] = self._episode_returns.copy()
         return obs, float(agent_rewards.mean()), terminated, truncated, info
+
+    def get_state(self) -> dict[str, Any]:
+        """The state needed to continue exactly where this env is (for checkpoints); the ParallelEnv must
+        have ``get_state``/``set_state`` (the thesis tasks do)."""
+        inner = getattr(self.parallel_env, "get_state", None)
+        if inner is None:
+            raise NotImplementedError(f"{type(self.parallel_env).__name__} cannot save its state")
+        return {"env": inner(), "returns": self._episode_returns.copy(), "last_obs": copy.deepcopy(self._last_obs)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.parallel_env.set_state(state["env"])
+        self._episode_returns = state["returns"].copy()
+        self._last_obs = copy.deepcopy(state["last_obs"])
 
     def render(self):
         return self.parallel_env.render()

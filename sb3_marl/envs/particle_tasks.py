@@ -6,9 +6,11 @@ on the step that reaches the goal, and termination on success (or truncation aft
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
+import pygame
 from mpe2._mpe_utils.core import Agent, World
 from mpe2._mpe_utils.simple_env import SimpleEnv
 from mpe2.simple_reference.simple_reference import Scenario as ReferenceScenario
@@ -107,6 +109,14 @@ class _TaskSimpleEnv(SimpleEnv):
 
     metadata = {"render_modes": ["human", "rgb_array"], "is_parallelizable": True, "render_fps": 10}
 
+    def close(self) -> None:
+        # mpe2's close() calls pygame.quit(), which breaks the fonts of every other open env (a render env
+        # next to training envs): close only this env's window.
+        if self.renderOn:
+            pygame.display.quit()
+            self.renderOn = False
+        self.screen = None
+
 
 class ParticleTaskEnv(ParallelEnv):
     """A thesis task as a PettingZoo ``ParallelEnv`` with continuous (soft) actions.
@@ -201,6 +211,20 @@ class ParticleTaskEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terminations, truncations, infos
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything a run needs to continue this env exactly (world, RNG, step counter)."""
+        return copy.deepcopy(
+            {"world": self.world, "np_random": self.raw_env.np_random, "steps": self.steps, "agents": self.agents}
+        )
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        state = copy.deepcopy(state)
+        self.world = self.raw_env.world = state["world"]
+        self._world_agents = list(self.world.agents)
+        self.raw_env.np_random = state["np_random"]
+        self.steps = self.raw_env.steps = state["steps"]
+        self.agents = list(state["agents"])
 
     def render(self):
         return self.raw_env.render()

@@ -43,8 +43,8 @@ class RecurrentCritic(nn.Module):
         state and index t the state after step t. No gradient (targets and branched actor losses only)."""
         with th.no_grad():
             z = self.encoder(x)
-            _, h_seq = self.sequence(x)
             h0, c0 = self.initial_state((x.shape[0],))
+            h_seq, _ = self.lstm(z, (h0[None].contiguous(), c0[None].contiguous()))
             h_prev = th.cat([h0[:, None], h_seq[:, :-1]], dim=1)
             # nn.LSTM returns no cell states: recompute the gates of every step at once from the known h_{t-1},
             # then the cell recurrence c_t = f_t c_{t-1} + i_t g_t (elementwise) along time.

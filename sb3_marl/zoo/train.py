@@ -1,0 +1,372 @@
+"""Train an agent team with the YAML hyperparameters of rl_zoo3's kind: ``python -m sb3_marl.zoo --task spread``.
+
+The run goes to ``<log-folder>/<algo>/<task>_<N>/`` (final model ``<task>.zip``, ``best_model.zip``,
+``evaluations.npz``, ``monitor.csv``, checkpoints, ``<task>/config.yml``, ``<task>/args.yml``, ``command.txt``)
+and TensorBoard to ``<tensorboard-log>/<task>/<ALGO>_<N>``. Every frequency counts env steps (one joint step of
+all agents), whatever ``--n-envs`` is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.save_util import load_from_zip_file
+
+from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
+from sb3_marl.common.observation_model import validate_noise
+from sb3_marl.envs import known_tasks, make_vec_env
+from sb3_marl.zoo import checkpoint as ckpt
+from sb3_marl.zoo.config import (
+    ALGOS,
+    ConfigError,
+    default_config_file,
+    parse_key_values,
+    task_hyperparams,
+    validate_hyperparams,
+)
+
+ALGO_CLASSES = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}
+TB_NAMES = {"maddpg": "MADDPG", "rec_maddpg": "RecMADDPG"}
+RUN_FILE = "run.yml"  # marks a folder as a zoo run and records its progress
+
+
+class UserError(Exception):
+    """A mistake on the command line: printed as one message, exit code 2."""
+
+
+class ProgressBar(BaseCallback):
+    """One progress bar over the whole run (SB3's restarts at every ``learn`` call)."""
+
+    def __init__(self, total: int) -> None:
+        super().__init__()
+        self.total = total
+        self.bar = None
+
+    def _on_training_start(self) -> None:
+        if self.bar is None:
+            from tqdm.rich import tqdm
+
+            self.bar = tqdm(total=self.total, initial=self.model.num_timesteps)
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.model.num_timesteps - self.bar.n)
+        return True
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_marl.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--task", help="a thesis task (speaker_listener, reference, spread) or an mpe2 module name")
+    parser.add_argument("--algo", default="rec_maddpg", choices=ALGOS, help="algorithm (default: rec_maddpg)")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="env steps (default: the YAML's)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: drawn and recorded)")
+    parser.add_argument("--other-obs-sigma", type=float, default=None, help="std of the noise on others' obs")
+    parser.add_argument("--other-act-tau", type=float, default=None, help="Gumbel-Softmax tau on others' actions")
+    parser.add_argument("--n-envs", type=int, default=None, help="env copies (default: the YAML's)")
+    parser.add_argument("-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters")
+    parser.add_argument("-conf", "--conf-file", default=None, help="own YAML file (default: zoo_configs/<algo>.yml)")
+    parser.add_argument("--env-kwargs", nargs="+", metavar="KEY:VALUE", help="task arguments, e.g. max_cycles:25")
+    parser.add_argument("--eval-freq", type=int, default=1000, help="env steps between evaluations (<= 0: none)")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="deterministic episodes per evaluation")
+    parser.add_argument("--save-freq", type=int, default=100_000, help="env steps between checkpoints (<= 0: none)")
+    parser.add_argument("-f", "--log-folder", default="logs", help="log folder (default: logs)")
+    parser.add_argument(
+        "-tb", "--tensorboard-log", default=None, help="TensorBoard folder (default: <log-folder>/tensorboard)"
+    )
+    parser.add_argument("--run-name", default=None, help="run folder name instead of <task>_<N>")
+    parser.add_argument("-i", "--trained-agent", default=None, help="continue training this model (.zip)")
+    parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue an interrupted run")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, fastest on 2 cores)")
+    parser.add_argument("-v", "--verbose", type=int, default=1, help="0: quiet, 1: info, 2: debug")
+    return parser
+
+
+def next_run_id(folder: str, task: str) -> int:
+    """rl_zoo3's numbering: one more than the largest ``<task>_<N>`` in the folder."""
+    best = 0
+    if os.path.isdir(folder):
+        for name in os.listdir(folder):
+            prefix, _, number = name.rpartition("_")
+            if prefix == task and number.isdigit():
+                best = max(best, int(number))
+    return best + 1
+
+
+def _yaml_safe(hyperparams: dict[str, Any]) -> dict[str, Any]:
+    out = dict(hyperparams)
+    if "policy_kwargs" in out:
+        kwargs = dict(out["policy_kwargs"])
+        if "activation_fn" in kwargs:
+            kwargs["activation_fn"] = f"nn.{kwargs['activation_fn'].__name__}"
+        out["policy_kwargs"] = kwargs
+    return out
+
+
+def _write_yaml(path: str, data: Any) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        yaml.safe_dump(data, f, sort_keys=False)
+    os.replace(tmp, path)
+
+
+def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """The run's settings from the command line (new run) or from its folder (``--resume``)."""
+    if args.resume:
+        run_dir = args.resume.rstrip("/")
+        run_file = os.path.join(run_dir, RUN_FILE)
+        if not os.path.isfile(run_file):
+            raise UserError(f"--resume {args.resume}: not a zoo run folder (no {RUN_FILE} in it)")
+        with open(run_file) as f:
+            run = yaml.safe_load(f)
+        run["run_dir"] = run_dir
+        run["hyperparams"] = validate_hyperparams(run["hyperparams"], os.path.join(run_dir, RUN_FILE))
+        return run
+
+    if args.task is None:
+        parser.error("--task is required (or --resume RUN_DIR)")
+    if args.task not in known_tasks():
+        raise UserError(f"unknown task {args.task!r}; known tasks: {', '.join(known_tasks())}")
+    for flag, value in (("--n-envs", args.n_envs), ("--n-timesteps", args.n_timesteps)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag} must be >= 1, got {value}")
+    if args.eval_episodes < 1:
+        raise UserError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.threads < 1:
+        raise UserError(f"--threads must be >= 1, got {args.threads}")
+    conf_file = args.conf_file or default_config_file(args.algo)
+    hyperparams = task_hyperparams(conf_file, args.task)
+    hyperparams.update(validate_hyperparams(parse_key_values(args.hyperparams, "-params"), "-params"))
+    if args.other_obs_sigma is not None:
+        hyperparams["other_obs_sigma"] = args.other_obs_sigma
+    if args.other_act_tau is not None:
+        hyperparams["other_act_tau"] = args.other_act_tau
+    try:
+        validate_noise(hyperparams.get("other_obs_sigma", 0.0), hyperparams.get("other_act_tau"))
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    if args.n_envs is not None:
+        hyperparams["n_envs"] = args.n_envs
+    if args.n_timesteps is not None:
+        hyperparams["n_timesteps"] = args.n_timesteps
+    env_kwargs = dict(hyperparams.pop("env_kwargs", {}) or {})
+    env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
+    seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
+
+    algo_folder = os.path.join(args.log_folder, args.algo)
+    if args.run_name:
+        if os.sep in args.run_name or args.run_name in (".", ".."):
+            raise UserError(f"--run-name must be a plain folder name, got {args.run_name!r}")
+        name, run_id = args.run_name, args.run_name
+        if os.path.exists(os.path.join(algo_folder, name)):
+            raise UserError(
+                f"run folder {os.path.join(algo_folder, name)} exists; continue it with --resume, or pick another name"
+            )
+    else:
+        run_id = next_run_id(algo_folder, args.task)
+        name = f"{args.task}_{run_id}"
+    tb_root = args.tensorboard_log or os.path.join(args.log_folder, "tensorboard")
+    return {
+        "run_dir": os.path.join(algo_folder, name),
+        "algo": args.algo,
+        "task": args.task,
+        "seed": seed,
+        "hyperparams": hyperparams,
+        "env_kwargs": env_kwargs,
+        "eval_freq": args.eval_freq,
+        "eval_episodes": args.eval_episodes,
+        "save_freq": args.save_freq,
+        "tensorboard_dir": os.path.join(tb_root, args.task, f"{TB_NAMES[args.algo]}_{run_id}"),
+        "tensorboard_root": tb_root,
+        "trained_agent": args.trained_agent,
+        "device": args.device,
+        "finished": False,
+    }
+
+
+def write_run_files(run: dict[str, Any], args: argparse.Namespace, argv: list[str]) -> None:
+    run_dir, task = run["run_dir"], run["task"]
+    os.makedirs(os.path.join(run_dir, task), exist_ok=True)
+    _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(run["hyperparams"]))
+    _write_yaml(os.path.join(run_dir, task, "args.yml"), {k: v for k, v in vars(args).items()})
+    with open(os.path.join(run_dir, "command.txt"), "w") as f:
+        f.write("python -m sb3_marl.zoo " + " ".join(shlex.quote(a) for a in argv) + "\n")
+    save_run_file(run)
+
+
+def save_run_file(run: dict[str, Any]) -> None:
+    data = {k: v for k, v in run.items() if k != "run_dir"}
+    data["hyperparams"] = _yaml_safe(run["hyperparams"])
+    _write_yaml(os.path.join(run["run_dir"], RUN_FILE), data)
+
+
+def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
+    cls = ALGO_CLASSES[run["algo"]]
+    hp = {k: v for k, v in run["hyperparams"].items() if k not in ("n_timesteps", "n_envs")}
+    policy = hp.pop("policy", next(iter(cls.policy_aliases)))
+    if run.get("trained_agent"):
+        path = run["trained_agent"]
+        if not os.path.isfile(path):
+            raise UserError(f"--trained-agent {path}: no such file")
+        try:
+            data, _, _ = load_from_zip_file(path, device="cpu")
+            spec = data.get("agent_spec") if data else None
+            if spec is not None and spec != env.get_attr("agent_spec", indices=[0])[0]:
+                raise ValueError(f"its agents {spec.to_dict()} are not the task's")
+            return cls.load(path, env=env, device=run["device"])
+        except (ValueError, KeyError) as err:
+            raise UserError(f"--trained-agent {path} does not fit task {run['task']!r}: {err}") from None
+    try:
+        return cls(policy, env, seed=run["seed"], device=run["device"], verbose=verbose, **hp)
+    except (ValueError, TypeError) as err:
+        raise UserError(f"hyperparameters for {run['algo']} on {run['task']}: {err}") from None
+
+
+def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    th.set_num_threads(args.threads)
+    run = resolve_run(args, parser)
+    run_dir, task, algo = run["run_dir"], run["task"], run["algo"]
+    if run.get("finished"):
+        print(f"run {run_dir} is already finished; nothing to do")
+        return 0
+    hp = run["hyperparams"]
+    total = int(hp.get("n_timesteps", 1_500_000))
+    n_envs = int(hp.get("n_envs", 1))
+    resuming = args.resume is not None
+    try:
+        found = ckpt.latest_checkpoint(run_dir) if resuming else None
+        env = make_vec_env(task, n_envs=n_envs, seed=None if found else run["seed"], **run["env_kwargs"])
+        eval_env = (
+            make_vec_env(task, n_envs=run["eval_episodes"], **run["env_kwargs"]) if run["eval_freq"] > 0 else None
+        )
+    except (ValueError, TypeError) as err:
+        raise UserError(str(err)) from None
+    if not resuming:
+        write_run_files(run, args, argv)
+
+    state = None
+    if found:
+        step, buffer = found
+        # force_reset=False keeps the observation the envs are at (their states are restored below)
+        model = ALGO_CLASSES[algo].load(
+            ckpt.model_path(run_dir, step), env=env, device=run["device"], force_reset=False
+        )
+        buffer.device = model.device
+        model.replay_buffer = buffer
+        state = ckpt.load_state(run_dir, step)
+        if state["exact"] and state["envs"] is not None:
+            ckpt.set_env_states(env, state["envs"])
+        else:
+            model._last_obs = None  # start new episodes (the envs were interrupted mid-step)
+        ckpt.restore_rng(state)
+    else:
+        model = build_model(run, env, verbose=0)
+
+    formats = ["tensorboard"] + (["stdout"] if args.verbose >= 1 else [])
+    model.set_logger(configure(run["tensorboard_dir"], formats))
+    callbacks: list[BaseCallback] = []
+    eval_cb = None
+    if eval_env is not None:
+        eval_cb = EnvStepEvalCallback(
+            eval_env,
+            run["eval_freq"],
+            log_path=run_dir,
+            best_model_save_path=run_dir,
+            seed=run["seed"] + 10_000,
+            verbose=max(0, args.verbose - 1),
+        )
+        callbacks.append(eval_cb)
+    monitor_path = os.path.join(run_dir, "monitor.csv")
+    if state is not None:
+        EpisodeCSVCallback.truncate(monitor_path, state["monitor_csv_bytes"])
+        if eval_cb is not None and state.get("eval") is not None:
+            eval_cb.set_state(state["eval"])
+    csv_cb = EpisodeCSVCallback(monitor_path, model.agent_spec.names, append=state is not None)
+    callbacks.append(csv_cb)
+    progress = ProgressBar(total) if args.progress else None
+    if progress is not None:
+        callbacks.append(progress)
+
+    if args.verbose >= 1:
+        print(f"{TB_NAMES[algo]} on {task}: {total:,} env steps, {n_envs} env copies, seed {run['seed']}")
+        print(f"Logs: {run_dir}")
+        print(f"TensorBoard: tensorboard --logdir {run['tensorboard_root']}")
+        if found:
+            print(f"Resuming from the checkpoint at {found[0]:,} env steps")
+
+    def checkpoint(exact: bool) -> int:
+        extra = {"eval": eval_cb.get_state() if eval_cb is not None else None, "monitor_csv_bytes": csv_cb.size()}
+        return ckpt.save_checkpoint(model, run_dir, extra, exact=exact)
+
+    save_freq = run["save_freq"]
+    start = time.time()
+    try:
+        while model.num_timesteps < total:
+            target = total
+            if save_freq > 0:
+                target = min(total, (model.num_timesteps // save_freq + 1) * save_freq)
+            # Chunks end at the same env steps in a straight and in a resumed run, so both compute the same.
+            model.learn(target - model.num_timesteps, callback=callbacks, reset_num_timesteps=False, log_interval=4)
+            if save_freq > 0 and model.num_timesteps < total:
+                checkpoint(exact=True)
+    except KeyboardInterrupt:
+        step = checkpoint(exact=False)
+        print(
+            f"\nInterrupted: checkpoint at {step:,} env steps written. Continue with:\n"
+            f"  python -m sb3_marl.zoo --resume {run_dir}",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        csv_cb.close()
+        if progress is not None:
+            progress.close()
+
+    atomic_model_save(model, os.path.join(run_dir, f"{task}.zip"))
+    run["finished"] = True
+    save_run_file(run)
+    wall = time.time() - start
+    if args.verbose >= 0:
+        print(f"Finished {TB_NAMES[algo]} on {task} after {model.num_timesteps:,} env steps in {wall:.0f} s")
+        if eval_cb is not None and eval_cb.evaluations_timesteps:
+            print(
+                f"  final evaluation: success rate {eval_cb.last_success_rate:.2f}, "
+                f"mean return {eval_cb.last_mean_reward:.2f} ({run['eval_episodes']} episodes)"
+            )
+        print(f"  model: {os.path.join(run_dir, task + '.zip')}")
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return train(args, parser, argv)
+    except (UserError, ConfigError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

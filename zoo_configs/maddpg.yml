@@ -1,0 +1,36 @@
+# MADDPG hyperparameters per task (thesis §4.1). The thesis ran both algorithms with agent models.
+# Every key is a MADDPG constructor argument, plus n_timesteps, policy, n_envs, env_kwargs, policy_kwargs.
+# n_envs changes nothing in the update-to-data ratio (one update round per train_freq env steps).
+speaker_listener: &thesis
+  n_timesteps: 1500000
+  policy: MlpPolicy
+  n_envs: 8
+  learning_rate: 0.001
+  critic_learning_rate: 0.01
+  gamma: 0.95
+  tau: 0.01
+  batch_size: 1024
+  buffer_size: 1000000
+  train_freq: 100
+  gradient_steps: 1
+  gumbel_temperature: 1.0
+  actor_logit_reg: 0.001
+  max_grad_norm: 0.5
+  use_agent_models: true
+  model_learning_rate: 0.0001
+  model_gradient_steps: 20
+  model_batch_size: 64
+  model_window: 5000
+  model_entropy_coef: 0.001
+  policy_kwargs: "dict(net_arch=[64, 64], activation_fn=nn.ReLU)"
+
+reference:
+  <<: *thesis
+
+spread:
+  <<: *thesis
+
+# Any other task (e.g. the mpe2 originals): Lowe's MADDPG, no agent models.
+default:
+  <<: *thesis
+  use_agent_models: false

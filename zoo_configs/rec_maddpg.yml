@@ -1,0 +1,33 @@
+# Rec-MADDPG hyperparameters per task (thesis §4.1, Algorithm 3). buffer_size and batch_size count episodes.
+# Every key is a RecMADDPG constructor argument, plus n_timesteps, policy, n_envs, env_kwargs, policy_kwargs.
+speaker_listener: &thesis
+  n_timesteps: 1500000
+  policy: MlpLstmPolicy
+  n_envs: 8
+  learning_rate: 0.001
+  critic_learning_rate: 0.01
+  gamma: 0.95
+  tau: 0.01
+  batch_size: 256
+  buffer_size: 50000
+  train_freq: 100
+  gradient_steps: 1
+  gumbel_temperature: 1.0
+  actor_logit_reg: 0.001
+  max_grad_norm: 0.5
+  use_agent_models: true
+  model_learning_rate: 0.0001
+  model_gradient_steps: 20
+  model_batch_size: 64
+  model_window: 5000
+  model_entropy_coef: 0.001
+  policy_kwargs: "dict(net_arch=[64, 64], activation_fn=nn.ReLU, lstm_hidden_size=64)"
+
+reference:
+  <<: *thesis
+
+spread:
+  <<: *thesis
+
+default:
+  <<: *thesis
