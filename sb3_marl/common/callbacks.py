@@ -156,7 +156,8 @@ class EnvStepEvalCallback(BaseCallback):
         self.logger.record("time/eval_seconds", time.time() - start, exclude="stdout")
         if self.verbose:
             print(
-                f"Eval num_timesteps={self.num_timesteps}, return={mean_reward:.2f}, success={self.last_success_rate:.2f}"
+                f"Eval num_timesteps={self.num_timesteps}, "
+                f"return={mean_reward:.2f}, success={self.last_success_rate:.2f}"
             )
         if mean_reward > self.best_mean_reward:
             self.best_mean_reward = mean_reward

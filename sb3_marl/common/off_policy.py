@@ -318,7 +318,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         while self.num_timesteps < total_timesteps:
             steps_before = self.num_timesteps
             next_boundary = (steps_before // freq + 1) * freq
-            vec_steps = max(1, math.ceil((next_boundary - steps_before) / n_envs))
+            # Stop at the next update boundary, or at the end of the run if that comes first.
+            vec_steps = max(1, math.ceil((min(next_boundary, total_timesteps) - steps_before) / n_envs))
             rollout = self.collect_rollouts(
                 self.env,
                 train_freq=TrainFreq(vec_steps, TrainFrequencyUnit.STEP),

@@ -78,7 +78,7 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
     state = {
         "step": step,
         "torch_rng": th.get_rng_state(),
-        "numpy_rng": np.random.get_state(),
+        "numpy_rng": np.random.get_state(),  # noqa: NPY002 (SB3 seeds the legacy global RNG)
         "python_rng": random.getstate(),
         "envs": env_states(model.get_env()) if exact else None,
         "exact": exact,
@@ -111,5 +111,5 @@ def load_state(run_dir: str, step: int) -> dict[str, Any]:
 
 def restore_rng(state: dict[str, Any]) -> None:
     th.set_rng_state(state["torch_rng"])
-    np.random.set_state(state["numpy_rng"])
+    np.random.set_state(state["numpy_rng"])  # noqa: NPY002
     random.setstate(state["python_rng"])

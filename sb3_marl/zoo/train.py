@@ -278,6 +278,10 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         ckpt.restore_rng(state)
     else:
         model = build_model(run, env, verbose=0)
+        # A trained agent (-i) trains n_timesteps more, as in rl_zoo3.
+        run["total_timesteps"] = int(model.num_timesteps) + total
+        save_run_file(run)
+    total = int(run.get("total_timesteps", total))
 
     formats = ["tensorboard"] + (["stdout"] if args.verbose >= 1 else [])
     model.set_logger(configure(run["tensorboard_dir"], formats))

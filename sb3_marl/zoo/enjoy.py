@@ -1,0 +1,145 @@
+"""Watch a trained run: ``python -m sb3_marl.zoo.enjoy --algo maddpg --task spread -f logs --exp-id 1``.
+
+Runs deterministic episodes, prints each episode's return and success, and with ``--gif FILE`` renders them
+(mpe2's ``rgb_array``) into an animated GIF. ``--folder RUN_DIR`` names a run folder directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch as th
+import yaml
+
+from sb3_marl.envs import MultiAgentEnv, known_tasks, make_parallel_env
+from sb3_marl.zoo.config import ALGOS
+from sb3_marl.zoo.train import ALGO_CLASSES, RUN_FILE, UserError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_marl.zoo.enjoy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--algo", default="rec_maddpg", choices=ALGOS)
+    parser.add_argument("--task", default=None)
+    parser.add_argument("-f", "--log-folder", default="logs")
+    parser.add_argument("--exp-id", type=int, default=0, help="run number N of <task>_<N> (0: the latest)")
+    parser.add_argument("--folder", default=None, help="a run folder, instead of --algo/--task/--exp-id")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--load-best", action="store_true", help="load best_model.zip")
+    which.add_argument("--load-checkpoint", type=int, metavar="K", help="load rl_model_K_steps.zip")
+    parser.add_argument("-n", "--n-episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--gif", default=None, metavar="FILE", help="render the episodes into this GIF")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the softmax")
+    return parser
+
+
+def find_run(args: argparse.Namespace) -> str:
+    if args.folder:
+        if not os.path.isfile(os.path.join(args.folder, RUN_FILE)):
+            raise UserError(f"--folder {args.folder}: not a zoo run folder (no {RUN_FILE} in it)")
+        return args.folder
+    if args.task is None:
+        raise UserError("give --task (with --algo, --exp-id) or --folder RUN_DIR")
+    if args.task not in known_tasks():
+        raise UserError(f"unknown task {args.task!r}; known tasks: {', '.join(known_tasks())}")
+    folder = os.path.join(args.log_folder, args.algo)
+    ids = sorted(
+        int(name.rpartition("_")[2])
+        for name in (os.listdir(folder) if os.path.isdir(folder) else [])
+        if name.rpartition("_")[0] == args.task and name.rpartition("_")[2].isdigit()
+    )
+    if not ids:
+        raise UserError(f"no runs of {args.algo} on {args.task} in {folder}")
+    exp_id = ids[-1] if args.exp_id == 0 else args.exp_id
+    if exp_id not in ids:
+        raise UserError(f"no run {args.task}_{exp_id} in {folder}; runs: {', '.join(f'{args.task}_{i}' for i in ids)}")
+    return os.path.join(folder, f"{args.task}_{exp_id}")
+
+
+def model_file(run_dir: str, task: str, args: argparse.Namespace) -> str:
+    if args.load_best:
+        path = os.path.join(run_dir, "best_model.zip")
+    elif args.load_checkpoint is not None:
+        path = os.path.join(run_dir, f"rl_model_{args.load_checkpoint}_steps.zip")
+    else:
+        path = os.path.join(run_dir, f"{task}.zip")
+    if not os.path.isfile(path):
+        models = sorted(f for f in os.listdir(run_dir) if f.endswith(".zip"))
+        raise UserError(f"{path} does not exist; models in {run_dir}: {', '.join(models) or 'none'}")
+    return path
+
+
+def write_gif(frames: list[np.ndarray], path: str, fps: int = 10) -> None:
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in frames]
+    tmp = f"{path}.tmp.gif"
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+
+
+def enjoy(args: argparse.Namespace) -> int:
+    th.set_num_threads(1)
+    if args.n_episodes < 1:
+        raise UserError(f"--n-episodes must be >= 1, got {args.n_episodes}")
+    if args.gif is not None and not args.gif.endswith(".gif"):
+        raise UserError(f"--gif must name a .gif file, got {args.gif!r}")
+    run_dir = find_run(args)
+    with open(os.path.join(run_dir, RUN_FILE)) as f:
+        run = yaml.safe_load(f)
+    task, algo = run["task"], run["algo"]
+    path = model_file(run_dir, task, args)
+    env_kwargs = dict(run.get("env_kwargs") or {})
+    if args.gif is not None:
+        env_kwargs["render_mode"] = "rgb_array"
+    env = MultiAgentEnv(make_parallel_env(task, **env_kwargs))
+    try:
+        model = ALGO_CLASSES[algo].load(path, device="cpu")
+    except Exception as err:  # a corrupt or foreign file: say which
+        raise UserError(f"cannot load {path} as a {algo} model: {err}") from None
+    if model.agent_spec != env.agent_spec:
+        raise UserError(f"{path} was trained for other agents than task {task!r}'s")
+    print(f"{path}: {args.n_episodes} {'stochastic' if args.stochastic else 'deterministic'} episodes of {task}")
+    frames: list[np.ndarray] = []
+    successes, returns = [], []
+    for episode in range(args.n_episodes):
+        obs, _ = env.reset(seed=args.seed + episode)
+        if args.gif is not None:
+            frames.append(env.render())
+        total, done, info = 0.0, False, {}
+        while not done:
+            action, _ = model.predict(obs, deterministic=not args.stochastic)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += reward
+            done = terminated or truncated
+            if args.gif is not None:
+                frames.append(env.render())
+        success = info.get("is_success")
+        successes.append(float(bool(success)))
+        returns.append(total)
+        per_agent = ", ".join(f"{n}={r:.2f}" for n, r in zip(model.agent_spec.names, info["agent_returns"]))
+        print(f"episode {episode + 1}: return {total:.2f} ({per_agent}), success {success}")
+    print(f"mean return {np.mean(returns):.2f}, success rate {np.mean(successes):.2f}")
+    env.close()
+    if args.gif is not None:
+        write_gif(frames, args.gif, fps=env.metadata.get("render_fps", 10))
+        print(f"GIF of {len(frames)} frames written to {args.gif}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return enjoy(args)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""The zoo: training CLI, run layout, TensorBoard, checkpoints and exact resume, errors, enjoy."""
+
+from __future__ import annotations
+
+import glob
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch as th
+import yaml
+
+from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.zoo import enjoy, train
+from sb3_marl.zoo.config import ConfigError, parse_policy_kwargs, task_hyperparams, validate_hyperparams
+
+FAST = ["-params", "learning_starts:300", "batch_size:8", "buffer_size:400", "model_gradient_steps:2"]
+FAST_MADDPG = ["-params", "learning_starts:300", "batch_size:32", "buffer_size:5000", "model_gradient_steps:2"]
+
+
+def zoo(tmp_path, *args: str) -> int:
+    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+
+
+@pytest.mark.parametrize("task", ["speaker_listener", "reference", "spread"])
+def test_train_writes_the_run_layout(tmp_path, task):
+    rc = zoo(
+        tmp_path,
+        "--task",
+        task,
+        "-n",
+        "2000",
+        "--seed",
+        "1",
+        "--eval-freq",
+        "1000",
+        "--eval-episodes",
+        "4",
+        "--save-freq",
+        "1000",
+        *FAST,
+    )
+    assert rc == 0
+    run = tmp_path / "logs" / "rec_maddpg" / f"{task}_1"
+    for name in (
+        f"{task}.zip",
+        "best_model.zip",
+        "evaluations.npz",
+        "monitor.csv",
+        "command.txt",
+        "run.yml",
+        f"{task}/config.yml",
+        f"{task}/args.yml",
+        "rl_model_1000_steps.zip",
+        "replay_buffer.pkl",
+    ):
+        assert (run / name).exists(), name
+    assert not glob.glob(str(run / "*.tmp*"))  # nothing half-written is left
+    data = np.load(run / "evaluations.npz")
+    assert data["timesteps"].tolist() == [1000, 2000]
+    assert data["results"].shape == data["ep_lengths"].shape == data["successes"].shape == (2, 4)
+    header = (run / "monitor.csv").read_text().splitlines()[0].split(",")
+    model = RecMADDPG.load(run / f"{task}.zip")
+    assert header == ["r", "l", "t", "env", "is_success", *[f"return_{n}" for n in model.agent_spec.names]]
+    config = yaml.safe_load((run / task / "config.yml").read_text())
+    assert config["batch_size"] == 8 and config["use_agent_models"] is True and config["n_timesteps"] == 2000
+    assert model.num_timesteps == 2000 and model.batch_size == 8
+    # a second run gets the next number
+    assert zoo(tmp_path, "--task", task, "-n", "200", "--eval-freq", "0", "--save-freq", "0", *FAST) == 0
+    assert (tmp_path / "logs" / "rec_maddpg" / f"{task}_2" / f"{task}.zip").exists()
+
+
+def test_tensorboard_tags(tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    rc = train.main(
+        [
+            "-f",
+            str(tmp_path / "logs"),
+            "--task",
+            "speaker_listener",
+            "--algo",
+            "maddpg",
+            "-n",
+            "1500",
+            "--eval-freq",
+            "500",
+            "--eval-episodes",
+            "3",
+            *FAST_MADDPG,
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    tb_root = tmp_path / "logs" / "tensorboard"
+    assert f"tensorboard --logdir {tb_root}" in out and "Logs: " in out and "final evaluation" in out
+    (event_dir,) = glob.glob(str(tb_root / "speaker_listener" / "MADDPG_1"))
+    tags = set(EventAccumulator(event_dir).Reload().Tags()["scalars"])
+    expected = {
+        "eval/success_rate",
+        "eval/mean_reward",
+        "rollout/ep_rew_mean",
+        "rollout/success_rate",
+        "time/fps",
+        "rollout/listener_0/ep_rew_mean",
+        "train/listener_0/critic_loss",
+        "train/speaker_0/actor_loss",
+        "eval/speaker_0/mean_reward",
+        "train/speaker_0/model_kl",
+    }
+    assert expected <= tags, expected - tags
+
+
+ARGS = [
+    "--task",
+    "reference",
+    "--algo",
+    "rec_maddpg",
+    "-n",
+    "4000",
+    "--seed",
+    "3",
+    "--eval-freq",
+    "1000",
+    "--eval-episodes",
+    "4",
+    "--save-freq",
+    "1000",
+    "-v",
+    "0",
+    *FAST,
+    "other_obs_sigma:0.3",
+]
+
+
+def _cli(tmp_path, *args):
+    return [sys.executable, "-m", "sb3_marl.zoo", "-f", str(tmp_path / "logs"), *args]
+
+
+def _params(path):
+    return [p.detach().clone() for p in RecMADDPG.load(path).policy.parameters()]
+
+
+def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path):
+    subprocess.run(_cli(tmp_path, *ARGS, "--run-name", "straight"), check=True, timeout=300)
+    proc = subprocess.Popen(_cli(tmp_path, *ARGS, "--run-name", "killed"))
+    killed = tmp_path / "logs" / "rec_maddpg" / "killed"
+    deadline = time.time() + 240
+    while not (killed / "rl_model_2000_steps.state.pkl").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "reference.zip").exists(), "the run finished before it could be killed"
+    subprocess.run(_cli(tmp_path, "--resume", str(killed)), check=True, timeout=300)
+    straight = tmp_path / "logs" / "rec_maddpg" / "straight"
+    a, b = np.load(straight / "evaluations.npz"), np.load(killed / "evaluations.npz")
+    for key in ("timesteps", "results", "ep_lengths", "successes"):
+        np.testing.assert_array_equal(a[key], b[key])
+    for p, q in zip(_params(straight / "reference.zip"), _params(killed / "reference.zip")):
+        assert th.equal(p, q)
+    assert len((straight / "monitor.csv").read_text().splitlines()) == len(
+        (killed / "monitor.csv").read_text().splitlines()
+    )
+    # a finished run is not trained again
+    out = subprocess.run(_cli(tmp_path, "--resume", str(killed)), capture_output=True, text=True, check=True)
+    assert "already finished" in out.stdout
+
+
+def test_ctrl_c_writes_a_checkpoint_and_the_run_continues(tmp_path):
+    args = [
+        "--task",
+        "speaker_listener",
+        "--algo",
+        "maddpg",
+        "-n",
+        "30000",
+        "--save-freq",
+        "0",
+        "--eval-freq",
+        "0",
+        "--run-name",
+        "stopped",
+        "-v",
+        "0",
+        *FAST_MADDPG,
+    ]
+    proc = subprocess.Popen(_cli(tmp_path, *args), stderr=subprocess.PIPE, text=True)
+    run = tmp_path / "logs" / "maddpg" / "stopped"
+    deadline = time.time() + 120
+    while not (run / "monitor.csv").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "--resume" in err
+    (state,) = glob.glob(str(run / "rl_model_*_steps.state.pkl"))
+    step = int(os.path.basename(state).split("_")[2])
+    assert step > 0
+    assert not (run / "speaker_listener.zip").exists()
+    assert train.main(["--resume", str(run), "-v", "0"]) == 0  # continues to the same total
+    model = MADDPG.load(run / "speaker_listener.zip")
+    assert model.num_timesteps == 30000 and model._n_updates > 0
+
+
+def test_trained_agent_continues_and_must_fit(tmp_path, capsys):
+    assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", "-n", "500", "--eval-freq", "0", *FAST_MADDPG) == 0
+    model_zip = str(tmp_path / "logs" / "maddpg" / "spread_1" / "spread.zip")
+    assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", "-n", "300", "--eval-freq", "0", "-i", model_zip) == 0
+    continued = MADDPG.load(tmp_path / "logs" / "maddpg" / "spread_2" / "spread.zip")
+    assert continued.num_timesteps == 504 + 304  # n_envs=8: 300 steps are 38 vector steps
+    capsys.readouterr()
+    assert zoo(tmp_path, "--task", "reference", "--algo", "maddpg", "-n", "300", "-i", model_zip) == 2
+    assert "does not fit task 'reference'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--task", "nope"], "unknown task 'nope'; known tasks: speaker_listener, reference, spread"),
+        (["--task", "spread", "--n-envs", "0"], "--n-envs must be >= 1, got 0"),
+        (["--task", "spread", "-params", "foo:1"], "-params: unknown key 'foo'; accepted:"),
+        (["--task", "spread", "-params", "batch_size"], "-params expects key:value items"),
+        (["--task", "spread", "-params", "batch_size:big"], "batch_size must be int, got 'big'"),
+        (["--task", "spread", "--other-obs-sigma", "-1"], "other_obs_sigma must be a number >= 0, got -1.0"),
+        (["--task", "spread", "--other-act-tau", "0"], "other_act_tau must be None (no action noise) or a number > 0"),
+        (["--resume", "/"], "not a zoo run folder"),
+        (["--task", "spread", "-i", "missing.zip"], "--trained-agent missing.zip: no such file"),
+        (["--task", "spread", "--env-kwargs", "max_cycles:0"], "max_cycles must be a positive integer, got 0"),
+    ],
+)
+def test_user_errors_exit_2_with_a_message(tmp_path, capsys, args, message):
+    assert zoo(tmp_path, *args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_unknown_algo_exits_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--task", "spread", "--algo", "ppo"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'ppo' (choose from 'rec_maddpg', 'maddpg')" in capsys.readouterr().err
+
+
+def test_yaml_errors_name_file_line_task_and_key(tmp_path, capsys):
+    bad = tmp_path / "bad.yml"
+    bad.write_text("spread:\n  batch_size: [1\n")
+    assert zoo(tmp_path, "--task", "spread", "-conf", str(bad)) == 2
+    assert f"{bad}, line 3: malformed YAML" in capsys.readouterr().err
+    bad.write_text("spread:\n  batchsize: 3\n")
+    with pytest.raises(ConfigError, match=f"{bad}, task spread: unknown key 'batchsize'"):
+        task_hyperparams(str(bad), "spread")
+    bad.write_text("spread:\n  use_agent_models: 1\n")
+    with pytest.raises(ConfigError, match="task spread: use_agent_models must be bool, got 1"):
+        task_hyperparams(str(bad), "spread")
+    bad.write_text("default:\n  gamma: 2.0\n")
+    assert zoo(tmp_path, "--task", "simple_v3", "-conf", str(bad), "-n", "10") == 2
+    assert "gamma must be in [0, 1], got 2.0" in capsys.readouterr().err
+    assert zoo(tmp_path, "--task", "spread", "-conf", str(tmp_path / "none.yml")) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_thesis_configs_and_policy_kwargs_parsing():
+    for algo, batch, buffer in (("maddpg", 1024, 1_000_000), ("rec_maddpg", 256, 50_000)):
+        for task in ("speaker_listener", "reference", "spread"):
+            hp = task_hyperparams(os.path.join("zoo_configs", f"{algo}.yml"), task)
+            assert (hp["batch_size"], hp["buffer_size"], hp["n_timesteps"]) == (batch, buffer, 1_500_000)
+            assert hp["use_agent_models"] is True and hp["gamma"] == 0.95 and hp["critic_learning_rate"] == 0.01
+    assert parse_policy_kwargs("dict(net_arch=[32, 32], activation_fn=nn.Tanh)", "x") == {
+        "net_arch": [32, 32],
+        "activation_fn": th.nn.Tanh,
+    }
+    with pytest.raises(ConfigError, match="is not a dict"):
+        parse_policy_kwargs("__import__('os').system('true')", "x")
+    with pytest.raises(ConfigError, match="unknown activation_fn 'nn.Foo'"):
+        validate_hyperparams({"policy_kwargs": {"activation_fn": "nn.Foo"}}, "x")
+
+
+def test_enjoy_prints_episodes_and_writes_a_gif(tmp_path, capsys):
+    assert (
+        zoo(
+            tmp_path,
+            "--task",
+            "speaker_listener",
+            "--algo",
+            "maddpg",
+            "-n",
+            "600",
+            "--eval-freq",
+            "300",
+            "--eval-episodes",
+            "2",
+            "--save-freq",
+            "300",
+            *FAST_MADDPG,
+        )
+        == 0
+    )
+    capsys.readouterr()
+    gif = tmp_path / "out.gif"
+    logs = str(tmp_path / "logs")
+    assert enjoy.main(["--algo", "maddpg", "--task", "speaker_listener", "-f", logs, "-n", "2", "--gif", str(gif)]) == 0
+    out = capsys.readouterr().out
+    assert "episode 1: return" in out and "episode 2: return" in out and "success rate" in out
+    from PIL import Image
+
+    with Image.open(gif) as image:
+        assert image.n_frames >= 4 and image.size[0] > 0
+    run = str(tmp_path / "logs" / "maddpg" / "speaker_listener_1")
+    assert enjoy.main(["--folder", run, "--load-best", "-n", "1"]) == 0
+    assert enjoy.main(["--folder", run, "--load-checkpoint", "304", "-n", "1"]) == 0  # 300 env steps: 38 x 8 envs
+    capsys.readouterr()
+    assert enjoy.main(["--folder", run, "--load-checkpoint", "7"]) == 2
+    assert "rl_model_7_steps.zip does not exist; models in" in capsys.readouterr().err
+    assert enjoy.main(["--algo", "maddpg", "--task", "spread", "-f", logs]) == 2
+    assert "no runs of maddpg on spread" in capsys.readouterr().err
