@@ -521,8 +521,8 @@ def test_unsupported_observation_space_is_a_clear_error():
         MADDPG("MlpPolicy", bad)
 
 
-def test_relative_paths_are_not_left_behind(tmp_path):
-    os.chdir(tmp_path)
+def test_relative_paths_are_not_left_behind(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     model = small_model()
     model.learn(100)
     assert os.listdir(tmp_path) == []

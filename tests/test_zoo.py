@@ -16,7 +16,13 @@ import yaml
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.zoo import enjoy, train
-from sb3_marl.zoo.config import ConfigError, parse_policy_kwargs, task_hyperparams, validate_hyperparams
+from sb3_marl.zoo.config import (
+    ConfigError,
+    default_config_file,
+    parse_policy_kwargs,
+    task_hyperparams,
+    validate_hyperparams,
+)
 
 FAST = ["-params", "learning_starts:300", "batch_size:8", "buffer_size:400", "model_gradient_steps:2"]
 FAST_MADDPG = ["-params", "learning_starts:300", "batch_size:32", "buffer_size:5000", "model_gradient_steps:2"]
@@ -266,7 +272,7 @@ def test_yaml_errors_name_file_line_task_and_key(tmp_path, capsys):
 def test_thesis_configs_and_policy_kwargs_parsing():
     for algo, batch, buffer in (("maddpg", 1024, 1_000_000), ("rec_maddpg", 256, 50_000)):
         for task in ("speaker_listener", "reference", "spread"):
-            hp = task_hyperparams(os.path.join("zoo_configs", f"{algo}.yml"), task)
+            hp = task_hyperparams(default_config_file(algo), task)
             assert (hp["batch_size"], hp["buffer_size"], hp["n_timesteps"]) == (batch, buffer, 1_500_000)
             assert hp["use_agent_models"] is True and hp["gamma"] == 0.95 and hp["critic_learning_rate"] == 0.01
     assert parse_policy_kwargs("dict(net_arch=[32, 32], activation_fn=nn.Tanh)", "x") == {

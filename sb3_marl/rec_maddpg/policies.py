@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch as th
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_marl.common.policies import MultiAgentPolicy
@@ -41,23 +42,19 @@ class RecurrentCritic(nn.Module):
     def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """All LSTM states along episodes ``x`` ``(B, L, in)``: ``h``, ``c`` ``(B, L + 1, H)``, index 0 the initial
         state and index t the state after step t. No gradient (targets and branched actor losses only)."""
+        lstm = self.lstm
         with th.no_grad():
-            z = self.encoder(x)
-            h0, c0 = self.initial_state((x.shape[0],))
-            h_seq, _ = self.lstm(z, (h0[None].contiguous(), c0[None].contiguous()))
-            h_prev = th.cat([h0[:, None], h_seq[:, :-1]], dim=1)
-            # nn.LSTM returns no cell states: recompute the gates of every step at once from the known h_{t-1},
-            # then the cell recurrence c_t = f_t c_{t-1} + i_t g_t (elementwise) along time.
-            gates = z @ self.lstm.weight_ih_l0.T + self.lstm.bias_ih_l0 + h_prev @ self.lstm.weight_hh_l0.T
-            gates = gates + self.lstm.bias_hh_l0
-            i, f, g, _ = gates.chunk(4, dim=-1)
-            i, f, g = th.sigmoid(i), th.sigmoid(f), th.tanh(g)
-            cells = [c0]
+            # nn.LSTM returns no cell states: step the cell along time, the input projection done once.
+            x_proj = F.linear(self.encoder(x), lstm.weight_ih_l0, lstm.bias_ih_l0)
+            h, c = self.initial_state((x.shape[0],))
+            hs, cs = [h], [c]
             for t in range(x.shape[1]):
-                cells.append(f[:, t] * cells[-1] + i[:, t] * g[:, t])
-            c_all = th.stack(cells, dim=1)
-            h_all = th.cat([h0[:, None], h_seq], dim=1)
-        return h_all, c_all
+                i, f, g, o = (x_proj[:, t] + F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)).chunk(4, dim=-1)
+                c = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
+                h = th.sigmoid(o) * th.tanh(c)
+                hs.append(h)
+                cs.append(c)
+            return th.stack(hs, dim=1).detach(), th.stack(cs, dim=1).detach()
 
     def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """One step from ``(h, c)`` for inputs ``x`` with any leading shape (e.g. every (b, t) at once).
