@@ -97,6 +97,7 @@ def test_tensorboard_tags(tmp_path, capsys):
             "500",
             "--eval-episodes",
             "3",
+            "-P",
             *FAST_MADDPG,
         ]
     )
@@ -121,26 +122,13 @@ def test_tensorboard_tags(tmp_path, capsys):
     assert expected <= tags, expected - tags
 
 
-ARGS = [
-    "--task",
-    "reference",
-    "--algo",
-    "rec_maddpg",
-    "-n",
-    "4000",
-    "--seed",
-    "3",
-    "--eval-freq",
-    "1000",
-    "--eval-episodes",
-    "4",
-    "--save-freq",
-    "1000",
-    "-v",
-    "0",
-    *FAST,
-    "other_obs_sigma:0.3",
-]
+COMMON = "-n 4000 --seed 3 --eval-freq 1000 --eval-episodes 4 --save-freq 1000 -v 0".split()
+RESUME_CASES = {
+    "rec_maddpg": ["--task", "reference", "--algo", "rec_maddpg", *COMMON, *FAST, "other_obs_sigma:0.3"],
+    # an mpe2 original (general-sum), with both noises and agent models
+    "maddpg": ["--task", "simple_adversary_v3", "--algo", "maddpg", *COMMON, *FAST_MADDPG]
+    + ["other_act_tau:2", "other_obs_sigma:0.2", "use_agent_models:true"],
+}
 
 
 def _cli(tmp_path, *args):
@@ -148,25 +136,28 @@ def _cli(tmp_path, *args):
 
 
 def _params(path):
-    return [p.detach().clone() for p in RecMADDPG.load(path).policy.parameters()]
+    return [p.detach().clone() for p in MADDPG.load(path).policy.parameters()]
 
 
-def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path):
-    subprocess.run(_cli(tmp_path, *ARGS, "--run-name", "straight"), check=True, timeout=300)
-    proc = subprocess.Popen(_cli(tmp_path, *ARGS, "--run-name", "killed"))
-    killed = tmp_path / "logs" / "rec_maddpg" / "killed"
+@pytest.mark.parametrize("algo", ["rec_maddpg", "maddpg"])
+def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path, algo):
+    args = RESUME_CASES[algo]
+    task = args[1]
+    subprocess.run(_cli(tmp_path, *args, "--run-name", "straight"), check=True, timeout=300)
+    proc = subprocess.Popen(_cli(tmp_path, *args, "--run-name", "killed"))
+    killed = tmp_path / "logs" / algo / "killed"
     deadline = time.time() + 240
     while not (killed / "rl_model_2000_steps.state.pkl").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert not (killed / "reference.zip").exists(), "the run finished before it could be killed"
+    assert not (killed / f"{task}.zip").exists(), "the run finished before it could be killed"
     subprocess.run(_cli(tmp_path, "--resume", str(killed)), check=True, timeout=300)
-    straight = tmp_path / "logs" / "rec_maddpg" / "straight"
+    straight = tmp_path / "logs" / algo / "straight"
     a, b = np.load(straight / "evaluations.npz"), np.load(killed / "evaluations.npz")
     for key in ("timesteps", "results", "ep_lengths", "successes"):
         np.testing.assert_array_equal(a[key], b[key])
-    for p, q in zip(_params(straight / "reference.zip"), _params(killed / "reference.zip")):
+    for p, q in zip(_params(straight / f"{task}.zip"), _params(killed / f"{task}.zip")):
         assert th.equal(p, q)
     assert len((straight / "monitor.csv").read_text().splitlines()) == len(
         (killed / "monitor.csv").read_text().splitlines()

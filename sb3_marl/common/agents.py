@@ -70,10 +70,18 @@ class AgentSpec:
     def joint_obs_dim(self) -> int:
         return int(sum(self.obs_dims))
 
+    @staticmethod
+    def _slices(dims: tuple[int, ...]) -> list[slice]:
+        offsets = np.concatenate([[0], np.cumsum(dims)]).astype(int)
+        return [slice(int(offsets[i]), int(offsets[i + 1])) for i in range(len(dims))]
+
     def action_slices(self) -> list[slice]:
         """Slices of each agent's vector inside the flat joint action."""
-        offsets = np.concatenate([[0], np.cumsum(self.action_dims)]).astype(int)
-        return [slice(int(offsets[i]), int(offsets[i + 1])) for i in range(self.n_agents)]
+        return self._slices(self.action_dims)
+
+    def obs_slices(self) -> list[slice]:
+        """Slices of each agent's observation inside the joint observation."""
+        return self._slices(self.obs_dims)
 
     def split_joint_action(self, joint_action: np.ndarray) -> dict[str, np.ndarray]:
         """Turn a flat joint action ``(..., joint_action_dim)`` into ``{agent: action}``.

@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from mpe2._mpe_utils.simple_env import SimpleEnv
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
@@ -22,6 +23,25 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_marl.common.agents import BOX, ONEHOT, AgentSpec, agent_spec_from_parallel_env, onehot_indices
 
 EnvSource = str | ParallelEnv | Callable[[], ParallelEnv]
+
+
+# What an mpe2 SimpleEnv changes during an episode (its world, scenario, RNG and AEC bookkeeping).
+_SIMPLE_ENV_STATE = (
+    "world",
+    "scenario",
+    "np_random",
+    "steps",
+    "agents",
+    "agent_selection",
+    "_agent_selector",
+    "rewards",
+    "_cumulative_rewards",
+    "terminations",
+    "truncations",
+    "infos",
+    "current_actions",
+    "original_cam_range",
+)
 
 
 class MultiAgentEnv(gym.Env):
@@ -161,15 +181,31 @@ class MultiAgentEnv(gym.Env):
         return obs, float(agent_rewards.mean()), terminated, truncated, info
 
     def get_state(self) -> dict[str, Any]:
-        """The state needed to continue exactly where this env is (for checkpoints); the ParallelEnv must
-        have ``get_state``/``set_state`` (the thesis tasks do)."""
-        inner = getattr(self.parallel_env, "get_state", None)
-        if inner is None:
+        """The state needed to continue exactly where this env is (for checkpoints): the ParallelEnv's own
+        ``get_state`` (the thesis tasks), or the episode state of an mpe2 ``SimpleEnv`` under PettingZoo's
+        wrappers; other envs raise NotImplementedError."""
+        getter = getattr(self.parallel_env, "get_state", None)
+        if getter is not None:
+            inner = getter()
+        elif isinstance(self.parallel_env.unwrapped, SimpleEnv):
+            raw = self.parallel_env.unwrapped
+            inner = copy.deepcopy({key: getattr(raw, key) for key in _SIMPLE_ENV_STATE})
+        else:
             raise NotImplementedError(f"{type(self.parallel_env).__name__} cannot save its state")
-        return {"env": inner(), "returns": self._episode_returns.copy(), "last_obs": copy.deepcopy(self._last_obs)}
+        return {"env": inner, "returns": self._episode_returns.copy(), "last_obs": copy.deepcopy(self._last_obs)}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        self.parallel_env.set_state(state["env"])
+        if hasattr(self.parallel_env, "set_state"):
+            self.parallel_env.set_state(state["env"])
+        else:
+            for key, value in copy.deepcopy(state["env"]).items():
+                setattr(self.parallel_env.unwrapped, key, value)
+            # PettingZoo's order-enforcing wrapper refuses a never-reset env: it is mid-episode now.
+            wrapper = getattr(self.parallel_env, "aec_env", None)
+            while wrapper is not None:
+                if hasattr(wrapper, "_has_reset"):
+                    wrapper._has_reset = True
+                wrapper = getattr(wrapper, "env", None)
         self._episode_returns = state["returns"].copy()
         self._last_obs = copy.deepcopy(state["last_obs"])
 

@@ -56,8 +56,8 @@ class OtherAgentsObservationModel:
         n = spec.n_agents
         obs_off = np.concatenate([[0], np.cumsum(spec.obs_dims)]).astype(int)
         act_off = np.concatenate([[0], np.cumsum(spec.action_dims)]).astype(int)
-        self.obs_slices = [slice(int(obs_off[i]), int(obs_off[i + 1])) for i in range(n)]
-        self.act_slices = [slice(int(act_off[i]), int(act_off[i + 1])) for i in range(n)]
+        self.obs_slices = spec.obs_slices()
+        self.act_slices = spec.action_slices()
         self.others_obs_idx = [
             np.concatenate([np.arange(obs_off[j], obs_off[j + 1]) for j in range(n) if j != i] or [np.zeros(0, int)])
             for i in range(n)

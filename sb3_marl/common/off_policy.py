@@ -299,7 +299,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int = 4,
-        tb_log_name: str = "run",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfMultiAgentOffPolicy:
@@ -308,6 +308,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         One update round of all agents (``gradient_steps`` updates each) per ``train_freq`` env steps; the
         remainder carries over vector steps, so the update-to-data ratio does not depend on ``n_envs``.
         """
+        # TensorBoard runs are named after the algorithm (MADDPG_1, RecMADDPG_1), as SB3's are.
+        tb_log_name = tb_log_name or type(self).__name__
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )

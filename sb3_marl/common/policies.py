@@ -89,12 +89,9 @@ class MultiAgentPolicy(BasePolicy):
         self.critic_lr = critic_lr
         self.model_lr = model_lr
         spec = agent_spec
-        n = spec.n_agents
-        obs_off = np.concatenate([[0], np.cumsum(spec.obs_dims)]).astype(int)
-        act_off = np.concatenate([[0], np.cumsum(spec.action_dims)]).astype(int)
-        self.obs_slices = [slice(int(obs_off[i]), int(obs_off[i + 1])) for i in range(n)]
-        self.act_slices = [slice(int(act_off[i]), int(act_off[i + 1])) for i in range(n)]
-        for i in range(n):
+        self.obs_slices = spec.obs_slices()
+        self.act_slices = spec.action_slices()
+        for i in range(spec.n_agents):
             if spec.action_kinds[i] == BOX:
                 low = th.as_tensor(spec.action_low[i], dtype=th.float32)
                 high = th.as_tensor(spec.action_high[i], dtype=th.float32)

@@ -62,17 +62,6 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i))."""
         return self.replay_buffer.sample(batch_size)
 
-    def learn(
-        self,
-        total_timesteps: int,
-        callback: Any = None,
-        log_interval: int = 4,
-        tb_log_name: str = "MADDPG",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> MADDPG:
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
-
     def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
         """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i, ``(n, B, 1)`` (eq 2.26 / 2.28)."""
         policy = self.policy

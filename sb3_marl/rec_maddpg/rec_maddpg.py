@@ -51,17 +51,6 @@ class RecMADDPG(MADDPG):
             policy, env, buffer_size=buffer_size, batch_size=batch_size, use_agent_models=use_agent_models, **kwargs
         )
 
-    def learn(
-        self,
-        total_timesteps: int,
-        callback: Any = None,
-        log_interval: int = 4,
-        tb_log_name: str = "RecMADDPG",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> RecMADDPG:
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
-
     def _buffer_episodes(self) -> int:
         return self.buffer_size  # buffer_size counts episodes
 

@@ -17,7 +17,10 @@ from torch import nn
 
 from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm
 
-CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "zoo_configs")
+# zoo_configs/ at the repository root (editable install); a zoo_configs/ in the working folder otherwise.
+_REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_REPO_CONFIGS = os.path.join(_REPO_ROOT, "zoo_configs")
+CONFIG_DIR = _REPO_CONFIGS if os.path.isdir(_REPO_CONFIGS) else os.path.join(os.getcwd(), "zoo_configs")
 ALGOS = ("rec_maddpg", "maddpg")
 
 #: keys of a task's entry that are not constructor arguments
