@@ -5,13 +5,17 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 import torch as th
-import torch.nn.functional as F
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples, episodes_for_transitions
 from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm
 from sb3_marl.maddpg.policies import MlpPolicy
+
+
+def masked_mean(x: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """Mean of ``x`` ``(B, L, k)`` over the valid steps only (padded steps weigh nothing)."""
+    return (x * mask).sum() / (mask.sum() * x.shape[-1]).clamp_min(1.0)
 
 
 class MADDPG(MultiAgentOffPolicyAlgorithm):
@@ -62,39 +66,55 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i))."""
         return self.replay_buffer.sample(batch_size)
 
+    # -- the critic along a batch: feedforward here; RecMADDPG runs its recurrent critic along episodes ------
+    def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples) -> th.Tensor:
+        """Mean over the batch (over valid steps only for padded episodes)."""
+        return x.mean() if batch.mask is None else masked_mean(x, batch.mask)
+
+    def _q(self, i: int, batch: MultiAgentSamples) -> th.Tensor:
+        """``Q_i(o, a)`` of the stored data in agent i's view."""
+        policy = self.policy
+        return policy.critics[i](policy.critic_input(i, batch.obs[i], batch.actions[i]))
+
+    def _q_next(self, i: int, batch: MultiAgentSamples, next_input: th.Tensor) -> th.Tensor:
+        """``Q'_i(o', a')`` of the target critic for the critic inputs of the next steps."""
+        return self.policy.critics_target[i](next_input)
+
+    def _q_branch(self, i: int, batch: MultiAgentSamples, branch_input: th.Tensor) -> th.Tensor:
+        """``Q_i`` with agent i's stored action replaced by its current policy's (the actor loss)."""
+        return self.policy.critics[i](branch_input)
+
     def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
-        """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i, ``(n, B, 1)`` (eq 2.26 / 2.28)."""
+        """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i (eq 2.26 / 2.28; 3.3)."""
         policy = self.policy
         with th.no_grad():
             targets = []
             for i in range(self.agent_spec.n_agents):
                 next_actions = self._target_actions(i, batch.next_obs[i])
-                q_next = policy.critics_target[i](policy.critic_input(i, batch.next_obs[i], next_actions))
-                targets.append(batch.rewards[:, i : i + 1] + self.gamma * (1.0 - batch.terminated) * q_next)
+                q_next = self._q_next(i, batch, policy.critic_input(i, batch.next_obs[i], next_actions))
+                targets.append(batch.rewards[..., i : i + 1] + self.gamma * (1.0 - batch.terminated) * q_next)
             return th.stack(targets)
 
     def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
-        """Eq 2.25, summed over agents (each critic's gradient comes only from its own term)."""
-        policy = self.policy
+        """Eq 2.25 (3.4-3.5), summed over agents (each critic's gradient comes only from its own term)."""
         targets = self.critic_targets(batch)
         losses, q_values = [], []
         for i in range(self.agent_spec.n_agents):
-            q = policy.critics[i](policy.critic_input(i, batch.obs[i], batch.actions[i]))
-            losses.append(F.mse_loss(q, targets[i]))
-            q_values.append(q.detach())
+            q = self._q(i, batch)
+            losses.append(self._batch_mean((q - targets[i]) ** 2, batch))
+            q_values.append(self._batch_mean(q.detach(), batch))
         return th.stack(losses).sum(), losses, q_values
 
     def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor]]:
-        """Eq 2.24 as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits^2)``, with a_-i from agent i's view."""
+        """Eq 2.24 (3.6) as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits^2)``, a_-i from agent i's view."""
         policy = self.policy
         losses = []
         for i in range(self.agent_spec.n_agents):
-            obs_i = batch.obs[i][:, policy.obs_slices[i]]
-            logits = policy.actors[i](obs_i)
+            logits = policy.actors[i](batch.obs[i][..., policy.obs_slices[i]])
             actions = batch.actions[i].clone()
-            actions[:, policy.act_slices[i]] = policy.to_action(i, logits)
-            q = policy.critics[i](policy.critic_input(i, batch.obs[i], actions))
-            losses.append(-q.mean() + self.actor_logit_reg * (logits**2).mean())
+            actions[..., policy.act_slices[i]] = policy.to_action(i, logits)
+            q = self._q_branch(i, batch, policy.critic_input(i, batch.obs[i], actions))
+            losses.append(-self._batch_mean(q, batch) + self.actor_logit_reg * self._batch_mean(logits**2, batch))
         return th.stack(losses).sum(), losses
 
     def _critic_step(self, batch: MultiAgentSamples) -> dict[str, Any]:

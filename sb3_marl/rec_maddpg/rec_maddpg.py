@@ -17,11 +17,6 @@ from sb3_marl.maddpg.maddpg import MADDPG
 from sb3_marl.rec_maddpg.policies import MlpLstmPolicy
 
 
-def masked_mean(x: th.Tensor, mask: th.Tensor) -> th.Tensor:
-    """Mean of ``x`` ``(B, L, k)`` over the valid steps only (padded steps weigh nothing)."""
-    return (x * mask).sum() / (mask.sum() * x.shape[-1]).clamp_min(1.0)
-
-
 class RecMADDPG(MADDPG):
     """Recurrent MADDPG. Same parameters as :class:`~sb3_marl.MADDPG`, with the thesis's defaults for it:
 
@@ -58,64 +53,36 @@ class RecMADDPG(MADDPG):
         """Uniform whole episodes (eq 3.2), zero-padded with a mask."""
         return self.replay_buffer.sample_episodes(batch_size)
 
-    def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
-        """Eq 3.3 for every agent, ``(n, B, L, 1)``.
-
-        Default: the target critic's state ``h_t`` is carried along the real episode (o_1..o_t with the stored
-        actions), then one step with ``(o_{t+1}, a'_{t+1})`` is branched off it for all (b, t) at once.
-        ``thesis_code_compat``: the target critic is rerun from h0 over the sequence of next steps only.
-        """
+    def _q(self, i: int, batch: MultiAgentSamples) -> th.Tensor:
+        """Eq 3.4: Q along the stored episodes from the learned initial state (one LSTM pass with gradient)."""
         policy = self.policy
-        targets = []
-        with th.no_grad():
-            for i in range(self.agent_spec.n_agents):
-                critic = policy.critics_target[i]
-                next_actions = self._target_actions(i, batch.next_obs[i])
-                next_input = policy.critic_input(i, batch.next_obs[i], next_actions)
-                if self.thesis_code_compat:
-                    q_next, _ = critic.sequence(next_input)
-                else:
-                    h_all, c_all = critic.states(policy.critic_input(i, batch.obs[i], batch.actions[i]))
-                    q_next, _, _ = critic.step(next_input, h_all[:, 1:], c_all[:, 1:])
-                reward = batch.rewards[..., i : i + 1]
-                targets.append(reward + self.gamma * (1.0 - batch.terminated) * q_next)
-        return th.stack(targets)
+        q, _ = policy.critics[i].sequence(policy.critic_input(i, batch.obs[i], batch.actions[i]))
+        return q
 
-    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
-        """Eq 3.4-3.5: squared TD errors along the episodes from the learned initial state, valid steps only."""
-        policy = self.policy
-        targets = self.critic_targets(batch)
-        losses, q_values = [], []
-        for i in range(self.agent_spec.n_agents):
-            q, _ = policy.critics[i].sequence(policy.critic_input(i, batch.obs[i], batch.actions[i]))
-            losses.append(masked_mean((q - targets[i]) ** 2, batch.mask))
-            q_values.append(masked_mean(q.detach(), batch.mask))
-        return th.stack(losses).sum(), losses, q_values
+    def _q_next(self, i: int, batch: MultiAgentSamples, next_input: th.Tensor) -> th.Tensor:
+        """Eq 3.3. Default: the target critic's state ``h_t`` is carried along the real episode (o_1..o_t with the
+        stored actions), then one step with ``(o_{t+1}, a'_{t+1})`` is branched off it for all (b, t) at once.
+        ``thesis_code_compat``: the target critic is rerun from h0 over the sequence of next steps only."""
+        critic = self.policy.critics_target[i]
+        if self.thesis_code_compat:
+            q_next, _ = critic.sequence(next_input)
+            return q_next
+        h_all, c_all = critic.states(self.policy.critic_input(i, batch.obs[i], batch.actions[i]))
+        q_next, _, _ = critic.step(next_input, h_all[:, 1:], c_all[:, 1:])
+        return q_next
 
-    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor]]:
-        """Eq 3.6: ``-Q_i(o_t, a_-i, mu_i(o_t), h_{t-1}) + reg * mean(logits^2)`` over valid steps.
-
-        Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at once.
-        ``thesis_code_compat``: the critic is rerun along the episode with ``a_i := mu_i(o_s)`` at every step,
-        its states detached between steps.
-        """
-        policy = self.policy
-        losses = []
-        for i in range(self.agent_spec.n_agents):
-            critic = policy.critics[i]
-            logits = policy.actors[i](batch.obs[i][..., policy.obs_slices[i]])
-            actions = batch.actions[i].clone()
-            actions[..., policy.act_slices[i]] = policy.to_action(i, logits)
-            branch_input = policy.critic_input(i, batch.obs[i], actions)
-            if self.thesis_code_compat:
-                h, c = critic.initial_state((branch_input.shape[0],))
-                steps = []
-                for t in range(branch_input.shape[1]):
-                    q_t, h, c = critic.step(branch_input[:, t], h.detach(), c.detach())
-                    steps.append(q_t)
-                q = th.stack(steps, dim=1)
-            else:
-                h_all, c_all = critic.states(policy.critic_input(i, batch.obs[i], batch.actions[i]))
-                q, _, _ = critic.step(branch_input, h_all[:, :-1], c_all[:, :-1])
-            losses.append(-masked_mean(q, batch.mask) + self.actor_logit_reg * masked_mean(logits**2, batch.mask))
-        return th.stack(losses).sum(), losses
+    def _q_branch(self, i: int, batch: MultiAgentSamples, branch_input: th.Tensor) -> th.Tensor:
+        """Eq 3.6. Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at
+        once. ``thesis_code_compat``: the critic is rerun along the episode with ``a_i := mu_i(o_s)`` at every step,
+        its states detached between steps."""
+        critic = self.policy.critics[i]
+        if self.thesis_code_compat:
+            h, c = critic.initial_state((branch_input.shape[0],))
+            steps = []
+            for t in range(branch_input.shape[1]):
+                q_t, h, c = critic.step(branch_input[:, t], h.detach(), c.detach())
+                steps.append(q_t)
+            return th.stack(steps, dim=1)
+        h_all, c_all = critic.states(self.policy.critic_input(i, batch.obs[i], batch.actions[i]))
+        q, _, _ = critic.step(branch_input, h_all[:, :-1], c_all[:, :-1])
+        return q
