@@ -1,0 +1,215 @@
+"""Run a grid of zoo runs: ``python -m sb3_marl.zoo.sweep --tasks speaker_listener --algos maddpg,rec_maddpg``.
+
+As in the thesis (§4.2), noise kinds vary one at a time: the cells are one no-noise cell, one cell per
+``--other-obs-sigma`` level and one per ``--other-act-tau`` level (their union, not their product), for every
+task, algorithm and seed. Each cell is a normal zoo run named after its parameters
+(``<log-folder>/<algo>/<task>_<noise>_s<seed>``) that can be inspected, resumed or rendered on its own. Any
+other flag is passed to every zoo run (e.g. ``-n 300000 --eval-freq 5000``).
+
+Rerunning the same sweep skips finished runs and resumes interrupted ones; a failing run is recorded with its
+error and the others go on. ``<log-folder>/sweep_results.csv`` (one row per run) is rewritten atomically after
+every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_marl.envs import known_tasks
+from sb3_marl.zoo.config import ALGOS
+from sb3_marl.zoo.train import RUN_FILE
+
+RESULTS_FILE = "sweep_results.csv"
+COLUMNS = (
+    "task",
+    "algo",
+    "noise_kind",
+    "noise_level",
+    "seed",
+    "run_dir",
+    "status",
+    "final_success",
+    "final_return",
+    "wall_time",
+    "error",
+)
+
+
+@dataclass
+class Cell:
+    """One run of the grid."""
+
+    task: str
+    algo: str
+    noise_kind: str  # "none", "obs" (other_obs_sigma) or "act" (other_act_tau)
+    noise_level: float
+    seed: int
+    results: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        noise = "none" if self.noise_kind == "none" else f"{self.noise_kind}{self.noise_level:g}"
+        return f"{self.task}_{noise}_s{self.seed}"
+
+    def run_dir(self, log_folder: str) -> str:
+        return os.path.join(log_folder, self.algo, self.name)
+
+    def zoo_args(self) -> list[str]:
+        args = ["--task", self.task, "--algo", self.algo, "--seed", str(self.seed)]
+        if self.noise_kind == "obs":
+            args += ["--other-obs-sigma", str(self.noise_level)]
+        elif self.noise_kind == "act":
+            args += ["--other-act-tau", str(self.noise_level)]
+        return args
+
+
+def parse_list(text: str | None, cast: type, flag: str, parser: argparse.ArgumentParser) -> list:
+    if not text:
+        return []
+    try:
+        return [cast(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        parser.error(f"{flag} must be a comma-separated list of {cast.__name__}s, got {text!r}")
+
+
+def grid(tasks: list[str], algos: list[str], seeds: list[int], sigmas: list[float], taus: list[float]) -> list[Cell]:
+    """The union of a no-noise cell, the obs-noise levels and the action-noise levels, per task, algo, seed."""
+    noises = [("none", 0.0)] + [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
+    return [Cell(t, a, kind, level, s) for t in tasks for a in algos for kind, level in noises for s in seeds]
+
+
+def final_figures(run_dir: str) -> tuple[float, float]:
+    """Success rate and mean return of the last evaluation of a run (NaN when it has none)."""
+    path = os.path.join(run_dir, "evaluations.npz")
+    if not os.path.exists(path):
+        return float("nan"), float("nan")
+    with np.load(path) as data:
+        if len(data["timesteps"]) == 0:
+            return float("nan"), float("nan")
+        return float(data["successes"][-1].mean()), float(data["results"][-1].mean())
+
+
+def run_status(run_dir: str) -> str:
+    """``finished``, ``interrupted`` (a folder to resume) or ``new``."""
+    run_file = os.path.join(run_dir, RUN_FILE)
+    if not os.path.exists(run_file):
+        return "new"
+    with open(run_file) as f:
+        return "finished" if (yaml.safe_load(f) or {}).get("finished") else "interrupted"
+
+
+def run_cell(cell: Cell, log_folder: str, passthrough: list[str], threads: int) -> Cell:
+    """Run (or resume, or skip) one cell as its own zoo process and record its outcome."""
+    run_dir = cell.run_dir(log_folder)
+    status = run_status(run_dir)
+    start = time.time()
+    if status == "finished":
+        cell.results.update(status="skipped (finished)")
+    else:
+        if status == "interrupted":
+            cmd = ["--resume", run_dir]
+        else:
+            cmd = [*cell.zoo_args(), "--run-name", cell.name, "-f", log_folder, *passthrough]
+        proc = subprocess.run(
+            [sys.executable, "-m", "sb3_marl.zoo", *cmd, "--threads", str(threads), "-v", "0"],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode == 0:
+            cell.results.update(status="finished")
+        else:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+            cell.results.update(status=f"failed (exit {proc.returncode})", error=" | ".join(tail))
+    success, ret = final_figures(run_dir)
+    cell.results.update(run_dir=run_dir, final_success=success, final_return=ret, wall_time=time.time() - start)
+    return cell
+
+
+def write_results(cells: list[Cell], path: str) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        for cell in cells:
+            row = {k: v for k, v in asdict(cell).items() if k in COLUMNS}
+            row.update({k: cell.results.get(k, "") for k in COLUMNS if k not in row})
+            writer.writerow(row)
+    os.replace(tmp, path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_marl.zoo.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--tasks", default="speaker_listener")
+    parser.add_argument("--algos", default="maddpg,rec_maddpg")
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", default=None, help="comma-separated seeds, e.g. 0,1,2")
+    seeds.add_argument("--n-seeds", type=int, default=None, help="seeds 0..N-1")
+    parser.add_argument("--other-obs-sigma", default="", help="obs-noise levels, e.g. 0.2,0.4")
+    parser.add_argument("--other-act-tau", default="", help="action-noise levels, e.g. 2,5")
+    parser.add_argument("-f", "--log-folder", default=os.path.join("logs", "sweep"))
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, passthrough = parser.parse_known_args(argv)
+    tasks = parse_list(args.tasks, str, "--tasks", parser)
+    algos = parse_list(args.algos, str, "--algos", parser)
+    for task in tasks:
+        if task not in known_tasks():
+            parser.error(f"unknown task {task!r}; known tasks: {', '.join(known_tasks())}")
+    for algo in algos:
+        if algo not in ALGOS:
+            parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGOS)}")
+    if args.n_seeds is not None:
+        if args.n_seeds < 1:
+            parser.error(f"--n-seeds must be >= 1, got {args.n_seeds}")
+        seed_list = list(range(args.n_seeds))
+    else:
+        seed_list = parse_list(args.seeds or "0", int, "--seeds", parser)
+    sigmas = parse_list(args.other_obs_sigma, float, "--other-obs-sigma", parser)
+    taus = parse_list(args.other_act_tau, float, "--other-act-tau", parser)
+    if any(s < 0 for s in sigmas):
+        parser.error(f"--other-obs-sigma levels must be >= 0, got {sigmas}")
+    if any(t <= 0 for t in taus):
+        parser.error(f"--other-act-tau levels must be > 0, got {taus}")
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    cells = grid(tasks, algos, seed_list, sigmas, taus)
+    os.makedirs(args.log_folder, exist_ok=True)
+    results_path = os.path.join(args.log_folder, RESULTS_FILE)
+    # threads per run so that workers x threads fits the cores
+    threads = max(1, (os.cpu_count() or 1) // args.workers)
+    print(f"{len(cells)} runs, {args.workers} at a time, {threads} thread(s) each; results: {results_path}")
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_cell, c, args.log_folder, passthrough, threads) for c in cells]
+        for future in as_completed(futures):
+            cell = future.result()
+            print(
+                f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success "
+                f"{cell.results['final_success']:.2f}",
+                flush=True,
+            )
+            write_results(cells, results_path)
+    write_results(cells, results_path)
+    failed = [c for c in cells if str(c.results.get("status", "")).startswith("failed")]
+    print(f"done: {len(cells) - len(failed)} ok, {len(failed)} failed")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

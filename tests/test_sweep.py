@@ -1,0 +1,144 @@
+"""Sweeps and their report: the grid, the local pool, skipping and failures, the statistics, the figures."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+import pytest
+import yaml
+from scipy import stats
+
+from sb3_marl.zoo import report, sweep
+from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
+
+
+def test_bootstrap_ci_by_hand():
+    sample = [0.2, 0.5, 0.9, 1.0, 0.4]
+    mean, low, high = bootstrap_ci(sample, n_resamples=10_000, seed=7)
+    # the same resamples by hand: indices from a seeded generator, then the pivotal (basic) interval
+    rng = np.random.default_rng(7)
+    means = np.asarray(sample)[rng.integers(0, 5, size=(10_000, 5))].mean(axis=1)
+    q_low, q_high = np.quantile(means, [0.025, 0.975])
+    assert mean == pytest.approx(0.6)
+    assert low == pytest.approx(2 * 0.6 - q_high) and high == pytest.approx(2 * 0.6 - q_low)
+    assert low < mean < high
+    assert bootstrap_ci(sample, seed=7) == bootstrap_ci(sample, seed=7)  # seeded
+    assert bootstrap_ci([0.3, 0.3, 0.3]) == (pytest.approx(0.3), pytest.approx(0.3), pytest.approx(0.3))
+    with pytest.raises(ValueError, match="at least one value"):
+        bootstrap_ci([])
+
+
+def test_welch_t_test_equals_scipy_and_the_formula():
+    a, b = [0.9, 1.0, 0.8, 0.95], [0.1, 0.4, 0.3]
+    t, p = welch_t_test(a, b)
+    expected = stats.ttest_ind(a, b, equal_var=False)
+    assert (t, p) == (pytest.approx(expected.statistic), pytest.approx(expected.pvalue))
+    va, vb = np.var(a, ddof=1) / 4, np.var(b, ddof=1) / 3
+    assert t == pytest.approx((np.mean(a) - np.mean(b)) / np.sqrt(va + vb))
+    assert np.isnan(welch_t_test([1.0], [0.0, 1.0])[1])
+    assert np.isnan(welch_t_test([1.0, 1.0], [1.0, 1.0])[1])
+
+
+def test_grid_is_the_union_of_the_noise_kinds():
+    cells = sweep.grid(["spread"], ["maddpg", "rec_maddpg"], [0, 1, 2], [0.2, 0.4], [2.0, 5.0])
+    kinds = sorted({(c.noise_kind, c.noise_level) for c in cells})
+    assert kinds == [("act", 2.0), ("act", 5.0), ("none", 0.0), ("obs", 0.2), ("obs", 0.4)]
+    assert len(cells) == 5 * 2 * 3
+    names = {c.name for c in cells}
+    assert "spread_obs0.4_s2" in names and "spread_act5_s0" in names and "spread_none_s1" in names
+    act = next(c for c in cells if c.noise_kind == "act")
+    assert act.zoo_args()[-2:] == ["--other-act-tau", "2.0"]
+
+
+FAST = [
+    "-n",
+    "1200",
+    "--eval-freq",
+    "400",
+    "--eval-episodes",
+    "3",
+    "--save-freq",
+    "0",
+    "-params",
+    "learning_starts:300",
+    "batch_size:16",
+    "buffer_size:1000",
+    "model_gradient_steps:1",
+]
+
+
+def _results(folder):
+    with open(os.path.join(folder, "sweep_results.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys):
+    folder = str(tmp_path / "sweep")
+    args = [
+        "--tasks",
+        "speaker_listener",
+        "--algos",
+        "maddpg,rec_maddpg",
+        "--seeds",
+        "0,1",
+        "--other-obs-sigma",
+        "0.4",
+        "-f",
+        folder,
+        "--workers",
+        "2",
+        *FAST,
+    ]
+    # one run folder is broken beforehand (an interrupted run that cannot be resumed): it must fail alone
+    broken = os.path.join(folder, "rec_maddpg", "speaker_listener_obs0.4_s1")
+    os.makedirs(broken)
+    with open(os.path.join(broken, "run.yml"), "w") as f:
+        yaml.safe_dump({"finished": False, "hyperparams": {"bad_key": 1}}, f)
+    assert sweep.main(args) == 1
+    rows = _results(folder)
+    assert len(rows) == 8  # 2 seeds x 2 levels (none, obs 0.4) x 2 algos
+    failed = [r for r in rows if r["status"].startswith("failed")]
+    assert [r["run_dir"] for r in failed] == [broken] and "bad_key" in failed[0]["error"]
+    for row in rows:
+        if row not in failed:
+            assert row["status"] == "finished" and 0.0 <= float(row["final_success"]) <= 1.0
+            assert os.path.exists(os.path.join(row["run_dir"], "speaker_listener.zip"))
+
+    # a rerun skips the finished runs (and records the broken one again)
+    assert sweep.main(args) == 1
+    statuses = sorted(r["status"] for r in _results(folder))
+    assert statuses.count("skipped (finished)") == 7
+
+    capsys.readouterr()
+    assert report.main([folder]) == 0
+    out_dir = os.path.join(folder, "report")
+    table = open(os.path.join(out_dir, "report.md")).read()
+    assert "| none | 0 | maddpg | 2 |" in table and "| obs | 0.4 | rec_maddpg | 1 |" in table
+    with open(os.path.join(out_dir, "report.csv")) as f:
+        cells = list(csv.DictReader(f))
+    assert len(cells) == 4 and "p_final_return_vs_rec_maddpg" in cells[0]
+    none_maddpg = next(c for c in cells if c["algo"] == "maddpg" and c["noise_kind"] == "none")
+    finals = [float(r["final_return"]) for r in rows if r["algo"] == "maddpg" and r["noise_kind"] == "none"]
+    assert float(none_maddpg["final_return"]) == pytest.approx(np.mean(finals))
+    for name in (
+        "curves_speaker_listener_obs.png",
+        "final_success_speaker_listener_obs.png",
+        "final_return_speaker_listener_obs.png",
+    ):
+        assert os.path.getsize(os.path.join(out_dir, name)) > 5000
+
+
+def test_bad_sweep_arguments(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--tasks", "nope", "-f", str(tmp_path)])
+    assert exc.value.code == 2 and "unknown task 'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(["--other-act-tau", "0", "-f", str(tmp_path)])
+    assert "--other-act-tau levels must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--seeds", "a,b", "-f", str(tmp_path)])
+    assert exc.value.code == 2 and "--seeds must be a comma-separated list of ints" in capsys.readouterr().err
+    assert report.main([str(tmp_path / "nothing")]) == 2
+    assert "not a sweep folder" in capsys.readouterr().err
