@@ -7,10 +7,17 @@ import os
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
 from scipy import stats
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_marl.zoo import report, sweep
+from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.envs import MultiAgentEnv
+from sb3_marl.zoo import qerror, report, sweep, train
 from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
 
 
@@ -142,3 +149,92 @@ def test_bad_sweep_arguments(tmp_path, capsys):
     assert exc.value.code == 2 and "--seeds must be a comma-separated list of ints" in capsys.readouterr().err
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "not a sweep folder" in capsys.readouterr().err
+
+
+class ConstantRewardEnv(ParallelEnv):
+    """Two agents, reward 1 each at every step, 5 steps: the true returns are known."""
+
+    metadata = {"name": "constant_v0"}
+    possible_agents = ["a", "b"]
+    max_cycles = 5
+
+    def observation_space(self, agent):
+        return spaces.Box(-1, 1, (2,), np.float32)
+
+    def action_space(self, agent):
+        return spaces.Discrete(3)
+
+    def reset(self, seed=None, options=None):
+        self.t, self.agents = 0, list(self.possible_agents)
+        return {a: np.zeros(2, np.float32) for a in self.agents}, {a: {} for a in self.agents}
+
+    def step(self, actions):
+        self.t += 1
+        done = self.t >= 5
+        obs = {a: np.full(2, self.t / 5, np.float32) for a in self.agents}
+        out = (
+            obs,
+            {a: 1.0 for a in self.agents},
+            {a: False for a in self.agents},
+            {a: done for a in self.agents},
+            {a: {} for a in self.agents},
+        )
+        if done:
+            self.agents = []
+        return out
+
+
+@pytest.mark.parametrize("algo", [MADDPG, RecMADDPG])
+def test_qerror_on_a_toy_case_with_known_returns(algo):
+    env = DummyVecEnv([lambda: Monitor(MultiAgentEnv(ConstantRewardEnv())) for _ in range(3)])
+    model = algo(list(algo.policy_aliases)[0], env, buffer_size=100, batch_size=4, seed=0, device="cpu")
+    returns = np.array([sum(0.95**k for k in range(5 - t)) for t in range(5)])
+    np.testing.assert_allclose(qerror.discounted_returns(np.ones((5, 2)), 0.95)[:, 0], returns)
+    episodes = qerror.collect_episodes(model, env)
+    assert len(episodes) == 3 and all(len(ep["actions"]) == 5 and len(ep["obs"]) == 6 for ep in episodes)
+    for critic in model.policy.critics:  # a critic that predicts the constant 2.0 everywhere
+        head = critic[-1] if algo is MADDPG else critic.head
+        th.nn.init.zeros_(head.weight)
+        th.nn.init.constant_(head.bias, 2.0)
+    mse, by_steps = qerror.q_errors(model, episodes)
+    assert mse == pytest.approx(np.mean((returns - 2.0) ** 2), rel=1e-5)
+    # steps until the end: 0 is the last step (R = 1), 4 the first
+    np.testing.assert_allclose(by_steps, (returns[::-1] - 2.0) ** 2, rtol=1e-5)
+
+
+def test_qerror_cli_on_a_zoo_run(tmp_path, capsys):
+    logs = str(tmp_path / "logs")
+    assert (
+        train.main(
+            [
+                "-f",
+                logs,
+                "--task",
+                "speaker_listener",
+                "--algo",
+                "maddpg",
+                "-n",
+                "400",
+                "--eval-freq",
+                "0",
+                "--save-freq",
+                "0",
+                "-v",
+                "0",
+                "-params",
+                "learning_starts:100",
+                "batch_size:16",
+            ]
+        )
+        == 0
+    )
+    run = os.path.join(logs, "maddpg", "speaker_listener_1")
+    out = str(tmp_path / "q")
+    assert qerror.main([run, run, "--episodes", "5", "-o", out]) == 0
+    printed = capsys.readouterr().out
+    assert "MSE" in printed and "mean MSE" in printed and "over 2 run(s)" in printed
+    with open(os.path.join(out, "qerror.csv")) as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["runs"] == "2" and float(row["mean_mse"]) > 0
+    assert os.path.getsize(os.path.join(out, "qerror_vs_steps.png")) > 5000
+    assert qerror.main([str(tmp_path)]) == 2
