@@ -81,23 +81,13 @@ def _results(folder):
         return list(csv.DictReader(f))
 
 
-def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys):
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys, backend):
+    if backend == "ray":
+        pytest.importorskip("ray", reason="the Ray backend is an optional extra: pip install 'sb3-marl[ray]'")
     folder = str(tmp_path / "sweep")
-    args = [
-        "--tasks",
-        "speaker_listener",
-        "--algos",
-        "maddpg,rec_maddpg",
-        "--seeds",
-        "0,1",
-        "--other-obs-sigma",
-        "0.4",
-        "-f",
-        folder,
-        "--workers",
-        "2",
-        *FAST,
-    ]
+    grid = "--tasks speaker_listener --algos maddpg,rec_maddpg --seeds 0,1 --other-obs-sigma 0.4".split()
+    args = [*grid, "-f", folder, "--workers", "2", "--backend", backend, *FAST]
     # one run folder is broken beforehand (an interrupted run that cannot be resumed): it must fail alone
     broken = os.path.join(folder, "rec_maddpg", "speaker_listener_obs0.4_s1")
     os.makedirs(broken)

@@ -6,9 +6,10 @@ task, algorithm and seed. Each cell is a normal zoo run named after its paramete
 (``<log-folder>/<algo>/<task>_<noise>_s<seed>``) that can be inspected, resumed or rendered on its own. Any
 other flag is passed to every zoo run (e.g. ``-n 300000 --eval-freq 5000``).
 
-Rerunning the same sweep skips finished runs and resumes interrupted ones; a failing run is recorded with its
-error and the others go on. ``<log-folder>/sweep_results.csv`` (one row per run) is rewritten atomically after
-every run.
+``--backend ray [--address ...]`` runs one Ray task per run (``pip install 'sb3-marl[ray]'``); the log folder
+must then be storage that every node sees. Rerunning the same sweep skips finished runs and resumes interrupted
+ones; a failing run is recorded with its error and the others go on. ``<log-folder>/sweep_results.csv`` (one row
+per run) is rewritten atomically after every run.
 """
 
 from __future__ import annotations
@@ -161,7 +162,38 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--other-act-tau", default="", help="action-noise levels, e.g. 2,5")
     parser.add_argument("-f", "--log-folder", default=os.path.join("logs", "sweep"))
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
+    parser.add_argument("--backend", default="local", choices=("local", "ray"), help="local process pool or Ray")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
     return parser
+
+
+def run_local(cells: list[Cell], args: argparse.Namespace, passthrough: list[str], threads: int, on_done) -> None:
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_cell, c, args.log_folder, passthrough, threads) for c in cells]
+        for future in as_completed(futures):
+            on_done(future.result())
+
+
+def run_ray(cells: list[Cell], args: argparse.Namespace, passthrough: list[str], threads: int, on_done) -> None:
+    """One Ray task per run; ``--log-folder`` must be storage that every node sees."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("error: --backend ray needs ray: pip install 'sb3-marl[ray]'") from None
+    if args.address:
+        ray.init(address=args.address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=args.workers * threads, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=threads)(run_cell)
+        pending = {remote.remote(c, args.log_folder, passthrough, threads): i for i, c in enumerate(cells)}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            index = pending.pop(done[0])
+            cells[index] = ray.get(done[0])  # the task's copy carries the results
+            on_done(cells[index])
+    finally:
+        ray.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -190,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     cells = grid(tasks, algos, seed_list, sigmas, taus)
+    args.log_folder = os.path.abspath(args.log_folder)  # the runs may start in other folders (Ray workers)
     os.makedirs(args.log_folder, exist_ok=True)
     results_path = os.path.join(args.log_folder, RESULTS_FILE)
     # threads per run so that workers x threads fits the cores
