@@ -94,6 +94,7 @@ def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys, b
     with open(os.path.join(broken, "run.yml"), "w") as f:
         yaml.safe_dump({"finished": False, "hyperparams": {"bad_key": 1}}, f)
     assert sweep.main(args) == 1
+    assert f"8 runs on {backend}" in capsys.readouterr().out
     rows = _results(folder)
     assert len(rows) == 8  # 2 seeds x 2 levels (none, obs 0.4) x 2 algos
     failed = [r for r in rows if r["status"].startswith("failed")]
@@ -228,3 +229,20 @@ def test_qerror_cli_on_a_zoo_run(tmp_path, capsys):
     assert row["runs"] == "2" and float(row["mean_mse"]) > 0
     assert os.path.getsize(os.path.join(out, "qerror_vs_steps.png")) > 5000
     assert qerror.main([str(tmp_path)]) == 2
+
+
+def test_grid_from_a_yaml_file(tmp_path):
+    path = tmp_path / "grid.yml"
+    path.write_text("tasks: [spread]\nalgos: [maddpg]\nn_seeds: 2\nother_obs_sigma: [0.2, 0.4]\nzoo_args: [-n, 1000]\n")
+    parser = sweep.build_parser()
+    grid = sweep.grid_from_file(str(path), parser)
+    assert grid == {
+        "tasks": "spread",
+        "algos": "maddpg",
+        "n_seeds": 2,
+        "other_obs_sigma": "0.2,0.4",
+        "zoo_args": ["-n", 1000],
+    }
+    path.write_text("task: spread\n")
+    with pytest.raises(SystemExit):
+        sweep.grid_from_file(str(path), parser)

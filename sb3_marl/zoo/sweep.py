@@ -153,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_marl.zoo.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument("--grid", default=None, metavar="FILE", help="YAML grid (its keys replace the flags)")
     parser.add_argument("--tasks", default="speaker_listener")
     parser.add_argument("--algos", default="maddpg,rec_maddpg")
     seeds = parser.add_mutually_exclusive_group()
@@ -196,9 +197,33 @@ def run_ray(cells: list[Cell], args: argparse.Namespace, passthrough: list[str],
         ray.shutdown()
 
 
+def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """A YAML grid: ``tasks``, ``algos``, ``seeds`` or ``n_seeds``, ``other_obs_sigma``, ``other_act_tau`` (lists)
+    and ``zoo_args`` (a list of zoo flags passed to every run)."""
+    keys = {"tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau", "zoo_args"}
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+    except (OSError, yaml.YAMLError) as err:
+        parser.error(f"--grid {path}: {err}")
+    if not isinstance(data, dict) or set(data) - keys:
+        parser.error(f"--grid {path}: expected a mapping with keys from {sorted(keys)}, got {data!r}")
+
+    def as_text(value: Any) -> str:
+        return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
+
+    return {k: (v if k in ("n_seeds", "zoo_args") else as_text(v)) for k, v in data.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, passthrough = parser.parse_known_args(argv)
+    if args.grid:
+        from_file = grid_from_file(args.grid, parser)
+        for key in ("tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau"):
+            if key in from_file:
+                setattr(args, key, from_file[key])
+        passthrough = [str(a) for a in from_file.get("zoo_args", [])] + passthrough
     tasks = parse_list(args.tasks, str, "--tasks", parser)
     algos = parse_list(args.algos, str, "--algos", parser)
     for task in tasks:
@@ -208,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         if algo not in ALGOS:
             parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGOS)}")
     if args.n_seeds is not None:
-        if args.n_seeds < 1:
+        if not isinstance(args.n_seeds, int) or args.n_seeds < 1:
             parser.error(f"--n-seeds must be >= 1, got {args.n_seeds}")
         seed_list = list(range(args.n_seeds))
     else:
@@ -227,17 +252,19 @@ def main(argv: list[str] | None = None) -> int:
     results_path = os.path.join(args.log_folder, RESULTS_FILE)
     # threads per run so that workers x threads fits the cores
     threads = max(1, (os.cpu_count() or 1) // args.workers)
-    print(f"{len(cells)} runs, {args.workers} at a time, {threads} thread(s) each; results: {results_path}")
-    with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_cell, c, args.log_folder, passthrough, threads) for c in cells]
-        for future in as_completed(futures):
-            cell = future.result()
-            print(
-                f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success "
-                f"{cell.results['final_success']:.2f}",
-                flush=True,
-            )
-            write_results(cells, results_path)
+    print(
+        f"{len(cells)} runs on {args.backend}, {args.workers} at a time, {threads} thread(s) each; "
+        f"results: {results_path}"
+    )
+
+    def on_done(cell: Cell) -> None:
+        print(
+            f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success {cell.results['final_success']:.2f}",
+            flush=True,
+        )
+        write_results(cells, results_path)
+
+    (run_ray if args.backend == "ray" else run_local)(cells, args, passthrough, threads, on_done)
     write_results(cells, results_path)
     failed = [c for c in cells if str(c.results.get("status", "")).startswith("failed")]
     print(f"done: {len(cells) - len(failed)} ok, {len(failed)} failed")
