@@ -20,8 +20,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-import numpy as np
-
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
@@ -34,22 +32,13 @@ def atomic_write_json(path: str, data: Any) -> None:
 
 def evaluate(model: Any, task: str, n_episodes: int, seed: int) -> tuple[float, float]:
     """Success rate and mean (mean-agent) return of ``n_episodes`` deterministic episodes, one batch of envs."""
+    from sb3_marl.common.callbacks import evaluate_batch
     from sb3_marl.envs import make_vec_env
 
-    env = make_vec_env(task, n_envs=n_episodes, seed=seed)
-    obs = env.reset()
-    done = np.zeros(n_episodes, dtype=bool)
-    successes = np.zeros(n_episodes)
-    returns = np.zeros(n_episodes)
-    while not done.all():
-        actions, _ = model.predict(obs, deterministic=True)
-        obs, rewards, dones, infos = env.step(actions)
-        returns += np.where(done, 0.0, rewards)
-        for k in np.flatnonzero(dones & ~done):
-            successes[k] = float(infos[k].get("is_success", False))
-        done |= dones
+    env = make_vec_env(task, n_envs=n_episodes)
+    result = evaluate_batch(model, env, seed=seed)
     env.close()
-    return float(successes.mean()), float(returns.mean())
+    return float(result["successes"].mean()), float(result["returns"].mean())
 
 
 def run_seed(args: dict[str, Any]) -> dict[str, Any]:
