@@ -526,3 +526,22 @@ def test_relative_paths_are_not_left_behind(tmp_path, monkeypatch):
     model = small_model()
     model.learn(100)
     assert os.listdir(tmp_path) == []
+
+
+def test_agents_update_simultaneously_from_the_pre_update_parameters():
+    """Agent 0's update of a round reads only its own networks, the others' target networks and the stored
+    data: changing agent 1's current actor before the round leaves agent 0's new parameters unchanged."""
+    model = small_model("reference", learning_starts=0).learn(200)
+    other = small_model("reference", learning_starts=0).learn(200)  # (torch's RNG is global: one after the other)
+    assert th.equal(flat_params(model.policy), flat_params(other.policy))  # the same seed: the same state
+    batch = model._sample_batch(32)
+    with th.no_grad():
+        for p in other.policy.actors[1].parameters():
+            p.add_(th.randn_like(p))
+    th.manual_seed(0)
+    model._critic_step(batch), model._actor_step(batch)
+    th.manual_seed(0)
+    other._critic_step(batch), other._actor_step(batch)
+    for net in ("actors", "critics"):
+        assert th.equal(flat_params(getattr(model.policy, net)[0]), flat_params(getattr(other.policy, net)[0]))
+    assert not th.equal(flat_params(model.policy.actors[1]), flat_params(other.policy.actors[1]))
