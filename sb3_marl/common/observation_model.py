@@ -54,18 +54,15 @@ class OtherAgentsObservationModel:
         self.tau = None if other_act_tau is None else float(other_act_tau)
         self.per_subspace = per_subspace
         n = spec.n_agents
-        obs_off = np.concatenate([[0], np.cumsum(spec.obs_dims)]).astype(int)
-        act_off = np.concatenate([[0], np.cumsum(spec.action_dims)]).astype(int)
         self.obs_slices = spec.obs_slices()
         self.act_slices = spec.action_slices()
-        self.others_obs_idx = [
-            np.concatenate([np.arange(obs_off[j], obs_off[j + 1]) for j in range(n) if j != i] or [np.zeros(0, int)])
-            for i in range(n)
-        ]
-        self.others_act_idx = [
-            np.concatenate([np.arange(act_off[j], act_off[j + 1]) for j in range(n) if j != i] or [np.zeros(0, int)])
-            for i in range(n)
-        ]
+
+        def others(slices: list[slice], i: int) -> np.ndarray:
+            parts = [np.arange(sl.start, sl.stop) for j, sl in enumerate(slices) if j != i]
+            return np.concatenate(parts) if parts else np.zeros(0, dtype=int)
+
+        self.others_obs_idx = [others(self.obs_slices, i) for i in range(n)]
+        self.others_act_idx = [others(self.act_slices, i) for i in range(n)]
         # Sub-spaces of the other agents' actions, in joint-action order, for every viewer.
         self.others_act_split = []
         for i in range(n):
