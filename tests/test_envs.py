@@ -654,7 +654,7 @@ def test_sb3_check_env(task):
 
 
 def test_make_vec_env_monitor_and_heterogeneous_obs():
-    vec = make_vec_env("speaker_listener", n_envs=3, seed=0)
+    vec = make_vec_env("speaker_listener", n_envs=3, seed=0, backend="mpe2")
     assert isinstance(vec, DummyVecEnv) and vec.num_envs == 3
     assert list(vec.observation_space.spaces) == ["speaker_0", "listener_0"]
     obs = vec.reset()
@@ -692,12 +692,12 @@ def _rollout(vec, steps: int, action_seed: int) -> list[np.ndarray]:
 
 @pytest.mark.parametrize("task", THESIS_TASKS)
 def test_seeds_reproduce(task):
-    first = _rollout(make_vec_env(task, n_envs=2, seed=3), 50, action_seed=0)
-    second = _rollout(make_vec_env(task, n_envs=2, seed=3), 50, action_seed=0)
+    first = _rollout(make_vec_env(task, n_envs=2, seed=3, backend="mpe2"), 50, action_seed=0)
+    second = _rollout(make_vec_env(task, n_envs=2, seed=3, backend="mpe2"), 50, action_seed=0)
     for a, b in zip(first, second):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(first[0][0], first[0][1])  # the two copies are seeded differently
-    other = _rollout(make_vec_env(task, n_envs=2, seed=4), 50, action_seed=0)
+    other = _rollout(make_vec_env(task, n_envs=2, seed=4, backend="mpe2"), 50, action_seed=0)
     assert not np.array_equal(first[0], other[0])
 
 

@@ -241,11 +241,17 @@ def make_vec_env(
     vec_env_cls: type[VecEnv] = DummyVecEnv,
     monitor_dir: str | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
+    backend: str = "auto",
     **env_kwargs: Any,
 ) -> VecEnv:
-    """An SB3 VecEnv of ``n_envs`` copies of a task, each ``Monitor(MultiAgentEnv(parallel_env))``.
+    """An SB3 VecEnv of ``n_envs`` copies of a task.
 
-    The Monitor's episode return is the mean-agent return; ``is_success`` is recorded at episode end.
+    ``backend="mpe2"`` builds a ``vec_env_cls`` of ``Monitor(MultiAgentEnv(parallel_env))``: the Monitor's
+    episode return is the mean-agent return; ``is_success`` is recorded at episode end. ``backend="batched"``
+    builds a :class:`~sb3_marl.envs.batched.BatchedParticleVecEnv`, which simulates all copies at once in NumPy
+    with the same spaces, rewards and ``info`` contract (the thesis tasks and their three mpe2 originals).
+    ``"auto"`` (default) takes the batched backend where it implements the task and the arguments (no
+    ``monitor_dir``, ``render_mode``, ``vec_env_cls`` other than ``DummyVecEnv``, or a ParallelEnv source), else mpe2.
 
     :param task_or_env: a task name, a function returning a ParallelEnv, or one ParallelEnv (``n_envs=1``)
     :param n_envs: number of copies
@@ -253,18 +259,32 @@ def make_vec_env(
     :param vec_env_cls: ``DummyVecEnv`` or ``SubprocVecEnv``
     :param monitor_dir: where Monitor writes its CSV files (none when ``None``)
     :param vec_env_kwargs: passed to ``vec_env_cls``
+    :param backend: ``"auto"``, ``"batched"`` or ``"mpe2"``
     :param env_kwargs: passed to the task (``max_cycles``, ``render_mode``, ...)
     """
     if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
         raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; accepted: {', '.join(BACKENDS)}")
+    if isinstance(task_or_env, str):
+        # Fail here, with the registry's message, rather than inside a subprocess or the batched backend.
+        _make_parallel(task_or_env, env_kwargs).close()
+    if backend != "mpe2":
+        reason = _batched_unavailable(task_or_env, env_kwargs, vec_env_cls, monitor_dir, vec_env_kwargs)
+        if reason is None:
+            from sb3_marl.envs.batched import BatchedParticleVecEnv
+
+            vec_env = BatchedParticleVecEnv(task_or_env, n_envs=n_envs, seed=seed, **env_kwargs)
+            if seed is not None:
+                vec_env.action_space.seed(seed)
+            return vec_env
+        if backend == "batched":
+            raise ValueError(f"backend='batched' is not available: {reason}; use backend='mpe2' or 'auto'")
     if isinstance(task_or_env, ParallelEnv) and n_envs > 1:
         raise ValueError(
             "one ParallelEnv instance cannot be copied into n_envs > 1 environments; pass a task name or a "
             "function that returns a new ParallelEnv"
         )
-    if isinstance(task_or_env, str):
-        # Fail here, with the registry's message, rather than inside a subprocess.
-        _make_parallel(task_or_env, env_kwargs).close()
 
     def make_one(rank: int) -> Callable[[], gym.Env]:
         def _init() -> gym.Env:
@@ -284,6 +304,28 @@ def make_vec_env(
         vec_env.seed(seed)
         vec_env.action_space.seed(seed)
     return vec_env
+
+
+BACKENDS = ("auto", "batched", "mpe2")
+
+
+def _batched_unavailable(
+    source: EnvSource,
+    env_kwargs: dict[str, Any],
+    vec_env_cls: type[VecEnv],
+    monitor_dir: str | None,
+    vec_env_kwargs: dict[str, Any] | None,
+) -> str | None:
+    """Why the batched backend cannot build this VecEnv (``None`` when it can)."""
+    from sb3_marl.envs.batched import batched_unsupported
+
+    if not isinstance(source, str):
+        return "it simulates tasks given by name, not a ParallelEnv or a factory"
+    if vec_env_cls is not DummyVecEnv or vec_env_kwargs:
+        return f"it is its own VecEnv (got vec_env_cls={vec_env_cls.__name__})"
+    if monitor_dir is not None:
+        return "it writes no Monitor files (monitor_dir)"
+    return batched_unsupported(source, env_kwargs)
 
 
 def _monitor_keywords(env: MultiAgentEnv) -> tuple[str, ...]:

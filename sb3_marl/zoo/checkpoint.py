@@ -21,6 +21,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 
 from sb3_marl.common.callbacks import atomic_model_save
+from sb3_marl.envs.batched import BatchedParticleVecEnv
 
 BUFFER_FILE = "replay_buffer.pkl"
 MONITOR_KEYS = (
@@ -49,8 +50,11 @@ def _atomic_pickle(obj: Any, path: str) -> None:
     os.replace(tmp, path)
 
 
-def env_states(vec_env: Any) -> list[dict[str, Any]] | None:
-    """Per env copy: the adapter's and its Monitor's state; None when an env cannot save its state."""
+def env_states(vec_env: Any) -> list[dict[str, Any]] | dict[str, Any] | None:
+    """The batched env's own state, or per env copy the adapter's and its Monitor's state; None when an env
+    cannot save its state."""
+    if isinstance(vec_env, BatchedParticleVecEnv):
+        return vec_env.get_state()
     states = []
     for env in getattr(vec_env, "envs", []):
         if not isinstance(env, Monitor):
@@ -63,7 +67,14 @@ def env_states(vec_env: Any) -> list[dict[str, Any]] | None:
     return states or None
 
 
-def set_env_states(vec_env: Any, states: list[dict[str, Any]]) -> None:
+def set_env_states(vec_env: Any, states: list[dict[str, Any]] | dict[str, Any]) -> None:
+    if isinstance(vec_env, BatchedParticleVecEnv):
+        if not isinstance(states, dict):
+            raise ValueError("the checkpoint holds per-copy mpe2 env states; resume it with --backend mpe2")
+        vec_env.set_state(states)
+        return
+    if isinstance(states, dict):
+        raise ValueError("the checkpoint holds a batched env state; resume it with --backend batched")
     for env, state in zip(vec_env.envs, states):
         env.unwrapped.set_state(state["env"])
         for key, value in state["monitor"].items():

@@ -24,6 +24,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
+from sb3_marl.common.env_adapter import BACKENDS
 from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.envs import known_tasks, make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
@@ -94,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue an interrupted run")
+    parser.add_argument(
+        "--backend",
+        default="auto",
+        choices=BACKENDS,
+        help="env simulation: batched NumPy (auto: where the task has it) or mpe2 (the reference path)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, fastest on 2 cores)")
     parser.add_argument("-v", "--verbose", type=int, default=1, help="0: quiet, 1: info, 2: debug")
     return parser
@@ -197,6 +204,7 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "tensorboard_root": tb_root,
         "trained_agent": args.trained_agent,
         "device": args.device,
+        "backend": args.backend,
         "finished": False,
     }
 
@@ -252,9 +260,14 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     resuming = args.resume is not None
     try:
         found = ckpt.latest_checkpoint(run_dir) if resuming else None
-        env = make_vec_env(task, n_envs=n_envs, seed=None if found else run["seed"], **run["env_kwargs"])
+        backend = run.get("backend", "mpe2")  # runs written before the batched backend used mpe2
+        env = make_vec_env(
+            task, n_envs=n_envs, seed=None if found else run["seed"], backend=backend, **run["env_kwargs"]
+        )
         eval_env = (
-            make_vec_env(task, n_envs=run["eval_episodes"], **run["env_kwargs"]) if run["eval_freq"] > 0 else None
+            make_vec_env(task, n_envs=run["eval_episodes"], backend=backend, **run["env_kwargs"])
+            if run["eval_freq"] > 0
+            else None
         )
     except (ValueError, TypeError) as err:
         raise UserError(str(err)) from None

@@ -1,0 +1,582 @@
+"""A batched NumPy particle world: many copies of a particle task stepped at once, as one SB3 VecEnv.
+
+The physics is mpe2's (``mpe2._mpe_utils.core.World``) in float64, written over arrays of shape
+``(n_envs, entities, 2)`` instead of Python objects: action forces, the soft contact force between colliding
+entities, damping, integration and communication, in mpe2's order of operations. The scenarios are the three
+thesis tasks (:mod:`sb3_marl.envs.particle_tasks`) and their mpe2 originals (``simple_speaker_listener_v4``,
+``simple_reference_v3``, ``simple_spread_v3``). Spaces, agent spec, rewards, ``info`` keys, termination and
+truncation are those of ``make_vec_env(task, backend="mpe2")`` (a ``DummyVecEnv`` of
+``Monitor(MultiAgentEnv(...))``); ``tests/test_batched.py`` checks them step by step against it.
+
+One difference: the copies share one random generator (seeded by ``seed()``, the first copy's seed), so a
+batched run is reproducible but does not draw the same initial states as ``n_envs`` separately seeded mpe2
+envs.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
+
+from sb3_marl.common.agents import AgentSpec
+from sb3_marl.envs.particle_tasks import SUCCESS_BONUS
+
+# mpe2 World constants
+DT = 0.1
+DAMPING = 0.25
+CONTACT_FORCE = 1e2
+CONTACT_MARGIN = 1e-3
+SENSITIVITY = 5.0  # SimpleEnv._set_action without agent.accel
+MOVE_DIM = 5  # no-op, -x, +x, -y, +y
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance over the last axis (2-D), as ``np.sqrt(np.sum(np.square(a - b)))``."""
+    d = a - b
+    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+
+
+class BatchedScenario:
+    """The task logic of one scenario over ``n`` copies: layout, resets, observations, rewards, success.
+
+    Entities are the agents (first) and the landmarks, as in ``World.entities``.
+    """
+
+    #: per agent: can move (has the 5 movement entries), is silent (no communication entries)
+    movable: tuple[bool, ...]
+    silent: tuple[bool, ...]
+    collide: tuple[bool, ...]
+    size: tuple[float, ...]
+    n_landmarks: int
+    dim_c: int
+    #: episodes end on success (the thesis tasks) rather than only by truncation
+    terminate_on_success = False
+    has_success = False
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.movable)
+
+    def reset(self, sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+    def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        """Per-agent rewards ``(n, n_agents)`` of the current state (success bonus excluded)."""
+        raise NotImplementedError
+
+    def success(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        raise NotImplementedError
+
+    def goals_from_world(self, world: Any) -> np.ndarray:
+        """The goal indices of an mpe2 ``World`` (to load its state into a copy)."""
+        return np.zeros(0, dtype=np.int64)
+
+    @staticmethod
+    def _uniform_positions(sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
+        sim.pos[idx] = rng.uniform(-1.0, 1.0, size=(len(idx), sim.n_entities, 2))
+        sim.vel[idx] = 0.0
+        sim.comm[idx] = 0.0
+
+
+def _landmark_index(world: Any, landmark: Any) -> int:
+    return next(i for i, lm in enumerate(world.landmarks) if lm is landmark)
+
+
+class SpeakerListener(BatchedScenario):
+    """``simple_speaker_listener_v4``: the speaker (static) sees the goal colour, the listener moves."""
+
+    movable = (False, True)
+    silent = (False, True)
+    collide = (False, False, False, False, False)
+    size = (0.075, 0.075, 0.04, 0.04, 0.04)
+    n_landmarks = 3
+    dim_c = 3
+    colours = np.array([[0.65, 0.15, 0.15], [0.15, 0.65, 0.15], [0.15, 0.15, 0.65]])
+
+    def reset(self, sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
+        sim.goals[idx, 0] = rng.integers(self.n_landmarks, size=len(idx))
+        self._uniform_positions(sim, idx, rng)
+
+    def goals_from_world(self, world: Any) -> np.ndarray:
+        return np.array([_landmark_index(world, world.agents[0].goal_b)])
+
+    def _goal_distance(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        return _dist(sim.pos[:, 1], sim.pos[sim.rows, 2 + sim.goals[:, 0]])
+
+    def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
+        speaker = self.colours[sim.goals[:, 0]]
+        listener = np.concatenate(
+            [sim.vel[:, 1], (sim.pos[:, 2:] - sim.pos[:, 1:2]).reshape(sim.num_envs, -1), sim.comm[:, 0]], axis=1
+        )
+        return [speaker, listener]
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        d = sim.pos[:, 1] - sim.pos[sim.rows, 2 + sim.goals[:, 0]]
+        reward = -(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # mpe2: minus the squared distance
+        return np.repeat(reward[:, None], 2, axis=1)
+
+
+class SpeakerListenerTask(SpeakerListener):
+    """The thesis task: reward minus the listener-goal distance, success within 0.1 (thesis §3.3.1)."""
+
+    terminate_on_success = True
+    has_success = True
+    goal_radius = 0.1
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        reward = -self._goal_distance(sim)
+        return np.repeat(reward[:, None], 2, axis=1)
+
+    def success(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        return self._goal_distance(sim) < self.goal_radius
+
+
+class Reference(BatchedScenario):
+    """``simple_reference_v3``: each agent sees the colour of the landmark the other must reach."""
+
+    movable = (True, True)
+    silent = (False, False)
+    collide = (False,) * 5
+    size = (0.05,) * 5
+    n_landmarks = 3
+    dim_c = 10
+    colours = np.array([[0.75, 0.25, 0.25], [0.25, 0.75, 0.25], [0.25, 0.25, 0.75]])
+
+    def __init__(self, local_ratio: float = 0.5) -> None:
+        self.local_ratio = local_ratio
+
+    def reset(self, sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
+        sim.goals[idx] = rng.integers(self.n_landmarks, size=(len(idx), 2))
+        self._uniform_positions(sim, idx, rng)
+
+    def goals_from_world(self, world: Any) -> np.ndarray:
+        return np.array([_landmark_index(world, agent.goal_b) for agent in world.agents])
+
+    def _goal_distances(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        """``(n, 2)``: agent i's goal_a is the other agent, its goal_b the landmark that agent must reach."""
+        return np.stack(
+            [_dist(sim.pos[:, 1 - i], sim.pos[sim.rows, 2 + sim.goals[:, i]]) for i in range(2)], axis=1
+        )
+
+    def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
+        landmarks = sim.pos[:, 2:]
+        return [
+            np.concatenate(
+                [
+                    sim.vel[:, i],
+                    (landmarks - sim.pos[:, i : i + 1]).reshape(sim.num_envs, -1),
+                    self.colours[sim.goals[:, i]],
+                    sim.comm[:, 1 - i],
+                ],
+                axis=1,
+            )
+            for i in range(2)
+        ]
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        local = -self._goal_distances(sim)
+        global_reward = (0.0 + local[:, 0] + local[:, 1]) / 2  # python sum() over the agents, then the mean
+        return global_reward[:, None] * (1 - self.local_ratio) + local * self.local_ratio
+
+
+class ReferenceTask(Reference):
+    """The thesis task: reward minus the sum of both goal distances, success when both are within 0.1."""
+
+    terminate_on_success = True
+    has_success = True
+    goal_radius = 0.1
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        d = self._goal_distances(sim)
+        reward = -(0.0 + d[:, 0] + d[:, 1])
+        return np.repeat(reward[:, None], 2, axis=1)
+
+    def success(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        return np.all(self._goal_distances(sim) < self.goal_radius, axis=1)
+
+
+class Spread(BatchedScenario):
+    """``simple_spread_v3``: N agents cover N landmarks and avoid each other (silent, full observability)."""
+
+    capture_radius = 0.1
+
+    def __init__(self, N: int = 3, local_ratio: float = 0.5, terminate_on_success: bool = False) -> None:  # noqa: N803
+        self.n = N
+        self.local_ratio = local_ratio
+        self.terminate_on_success = terminate_on_success
+        self.movable = (True,) * N
+        self.silent = (True,) * N
+        self.collide = (True,) * N + (False,) * N
+        self.size = (0.15,) * N + (0.05,) * N
+        self.n_landmarks = N
+        self.dim_c = 2
+
+    def reset(self, sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
+        self._uniform_positions(sim, idx, rng)
+
+    def _min_distances(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        """``(n, landmarks)``: each landmark's distance to its nearest agent."""
+        agents, landmarks = sim.pos[:, : self.n, None], sim.pos[:, None, self.n :]
+        return _dist(agents, landmarks).min(axis=1)
+
+    def _collisions(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        """``(n, agents, agents)``: overlapping pairs (``is_collision``), the diagonal excluded."""
+        agents = sim.pos[:, : self.n]
+        dist = _dist(agents[:, :, None], agents[:, None, :])
+        limit = np.add.outer(np.asarray(self.size[: self.n]), np.asarray(self.size[: self.n]))
+        hits = dist < limit
+        hits[:, np.arange(self.n), np.arange(self.n)] = False
+        return hits
+
+    def _global_reward(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        min_dists = self._min_distances(sim)
+        total = np.zeros(sim.num_envs)
+        for j in range(min_dists.shape[1]):  # mpe2's left-to-right float sum
+            total = total - min_dists[:, j]
+        return total
+
+    def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
+        n, pos = self.n, sim.pos
+        obs = []
+        for i in range(n):
+            others = [j for j in range(n) if j != i]
+            obs.append(
+                np.concatenate(
+                    [
+                        sim.vel[:, i],
+                        pos[:, i],
+                        (pos[:, n:] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
+                        (pos[:, others] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
+                        sim.comm[:, others].reshape(sim.num_envs, -1),
+                    ],
+                    axis=1,
+                )
+            )
+        return obs
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        local = -self._collisions(sim).sum(axis=2).astype(np.float64)
+        return self._global_reward(sim)[:, None] * (1 - self.local_ratio) + local * self.local_ratio
+
+    def terminal(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        return np.all(self._min_distances(sim) < self.capture_radius, axis=1)
+
+
+class SpreadTask(Spread):
+    """The thesis task: communication (dim 5) instead of the others' positions, success when every landmark is
+    covered (distance < agent size + landmark size), reward minus the covering distances and the colliding pairs.
+    """
+
+    terminate_on_success = True
+    has_success = True
+
+    def __init__(self) -> None:
+        super().__init__(N=3)
+        self.silent = (False,) * 3
+        self.dim_c = 5
+        self.colours = np.full((3, 3), 0.25)
+
+    def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
+        n, pos = self.n, sim.pos
+        colours = np.broadcast_to(self.colours.reshape(1, -1), (sim.num_envs, self.colours.size))
+        obs = []
+        for i in range(n):
+            others = [j for j in range(n) if j != i]
+            obs.append(
+                np.concatenate(
+                    [
+                        sim.vel[:, i],
+                        (pos[:, n:] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
+                        colours,
+                        sim.comm[:, others].reshape(sim.num_envs, -1),
+                    ],
+                    axis=1,
+                )
+            )
+        return obs
+
+    def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        pairs = np.triu(self._collisions(sim)).sum(axis=(1, 2))
+        reward = self._global_reward(sim) - pairs
+        return np.repeat(reward[:, None], self.n, axis=1)
+
+    def success(self, sim: BatchedParticleVecEnv) -> np.ndarray:
+        return np.all(self._min_distances(sim) < self.size[0] + self.size[-1], axis=1)
+
+
+#: task -> (scenario class, the task kwargs it implements; the others need backend="mpe2")
+BATCHED_SCENARIOS: dict[str, tuple[type[BatchedScenario], tuple[str, ...]]] = {
+    "speaker_listener": (SpeakerListenerTask, ()),
+    "reference": (ReferenceTask, ()),
+    "spread": (SpreadTask, ()),
+    "simple_speaker_listener_v4": (SpeakerListener, ()),
+    "simple_reference_v3": (Reference, ("local_ratio",)),
+    "simple_spread_v3": (Spread, ("N", "local_ratio", "terminate_on_success")),
+}
+#: task kwargs that change nothing in the simulation (rendering) or that are checked and then passed on
+_COMMON_KWARGS = ("max_cycles", "dynamic_rescaling")
+#: kwargs whose default value the batched backend implements, and nothing else
+_DEFAULT_ONLY = {"curriculum": False, "num_agent_neighbors": None, "num_landmark_neighbors": None}
+
+
+def batched_unsupported(task: str, env_kwargs: dict[str, Any]) -> str | None:
+    """Why ``task`` with ``env_kwargs`` cannot run on the batched backend (``None`` when it can)."""
+    if task not in BATCHED_SCENARIOS:
+        return f"task {task!r} has no batched implementation (batched tasks: {', '.join(BATCHED_SCENARIOS)})"
+    _, options = BATCHED_SCENARIOS[task]
+    for key, value in env_kwargs.items():
+        if key in options or key in _COMMON_KWARGS:
+            continue
+        if key in _DEFAULT_ONLY and value == _DEFAULT_ONLY[key]:
+            continue
+        if key == "render_mode" and value is None:
+            continue
+        return f"{key}={value!r} is not implemented by the batched backend for task {task!r}"
+    return None
+
+
+class BatchedParticleVecEnv(VecEnv):
+    """``n_envs`` copies of a particle task as one SB3 VecEnv, simulated together in NumPy.
+
+    Observations are an ``OrderedDict`` of ``(n_envs, obs_dim)`` float32 arrays in agent order, the reward the
+    mean of the agents' rewards; each step's ``info`` has ``agent_rewards`` and, at the end of an episode,
+    ``agent_returns``, ``episode`` (Monitor's ``r``, ``l``, ``t``), ``terminal_observation``,
+    ``TimeLimit.truncated`` and, for the thesis tasks, ``is_success``. Finished copies reset automatically.
+
+    :param task: a task in :data:`BATCHED_SCENARIOS`
+    :param n_envs: number of copies
+    :param seed: seed of the copies' shared random generator (applied at the first reset)
+    :param env_kwargs: the task's kwargs (``max_cycles``, and for the originals ``local_ratio``, ``N``, ...)
+    """
+
+    def __init__(self, task: str, n_envs: int = 1, seed: int | None = None, **env_kwargs: Any) -> None:
+        from sb3_marl.common.env_adapter import MultiAgentEnv
+        from sb3_marl.envs.registry import make_parallel_env
+
+        reason = batched_unsupported(task, env_kwargs)
+        if reason is not None:
+            raise ValueError(reason + "; use backend='mpe2'")
+        # The reference env gives the exact spaces and agent spec of the mpe2 path (and checks the kwargs).
+        reference = MultiAgentEnv(make_parallel_env(task, **env_kwargs))
+        cls, options = BATCHED_SCENARIOS[task]
+        self.scenario: BatchedScenario = cls(**{k: v for k, v in env_kwargs.items() if k in options})
+        self.task = task
+        self.env_kwargs = dict(env_kwargs)
+        self.agent_spec: AgentSpec = reference.agent_spec
+        self.max_episode_steps: int = int(reference.max_episode_steps)
+        self.render_mode = None
+        observation_space, action_space = reference.observation_space, reference.action_space
+        reference.close()
+        super().__init__(n_envs, observation_space, action_space)
+
+        sc = self.scenario
+        self.n_agents = sc.n_agents
+        self.n_entities = sc.n_agents + sc.n_landmarks
+        self.rows = np.arange(n_envs)
+        self.pos = np.zeros((n_envs, self.n_entities, 2))
+        self.vel = np.zeros((n_envs, self.n_entities, 2))
+        self.comm = np.zeros((n_envs, self.n_agents, sc.dim_c))
+        self.goals = np.zeros((n_envs, 2), dtype=np.int64)
+        self.steps = np.zeros(n_envs, dtype=np.int64)
+        self.episode_returns = np.zeros((n_envs, self.n_agents))
+        self.episode_mean_returns = np.zeros(n_envs)
+        self.episode_starts = np.zeros(n_envs)
+        self._actions: np.ndarray | None = None
+        self._rng = np.random.default_rng(seed)
+        self._obs: OrderedDict[str, np.ndarray] | None = None
+        if seed is not None:
+            self.seed(seed)
+        # Where each agent's action entries sit in the joint action.
+        self._action_slices = self.agent_spec.action_slices()
+        self._movable = np.array(sc.movable)
+        self._collide_pairs = [
+            (a, b)
+            for a in range(self.n_entities)
+            for b in range(a + 1, self.n_entities)
+            if sc.collide[a] and sc.collide[b]
+        ]
+
+    # -- simulation ------------------------------------------------------------------------------------
+    def _reset_copies(self, idx: np.ndarray) -> None:
+        self.scenario.reset(self, idx, self._rng)
+        self.steps[idx] = 0
+        self.episode_returns[idx] = 0.0
+        self.episode_mean_returns[idx] = 0.0
+        self.episode_starts[idx] = time.time()
+
+    def _apply_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Decode the soft actions like ``SimpleEnv._set_action``; set the utterances; return the agents' forces.
+
+        The movement difference is taken in float32 (the action's dtype), then scaled in float64, as in mpe2.
+        """
+        sc = self.scenario
+        actions = np.clip(actions.astype(np.float32, copy=False), self.action_space.low, self.action_space.high)
+        force = np.zeros((self.num_envs, self.n_agents, 2))
+        for i, sl in enumerate(self._action_slices):
+            a = actions[:, sl]
+            if sc.movable[i]:
+                force[:, i, 0] = (a[:, 2] - a[:, 1]).astype(np.float64) * SENSITIVITY
+                force[:, i, 1] = (a[:, 4] - a[:, 3]).astype(np.float64) * SENSITIVITY
+                a = a[:, MOVE_DIM:]
+            # World.update_agent_state: the utterance is the action itself (no comm noise), zeros when silent.
+            self.comm[:, i] = 0.0 if sc.silent[i] else a
+        return force
+
+    def _physics(self, agent_force: np.ndarray) -> None:
+        """``World.apply_environment_force`` and ``World.integrate_state`` over all copies."""
+        sc = self.scenario
+        force = np.zeros((self.num_envs, self.n_entities, 2))
+        force[:, : self.n_agents] = agent_force
+        for a, b in self._collide_pairs:
+            delta = self.pos[:, a] - self.pos[:, b]
+            dist = np.sqrt(np.sum(np.square(delta), axis=1))
+            penetration = np.logaddexp(0, -(dist - (sc.size[a] + sc.size[b])) / CONTACT_MARGIN) * CONTACT_MARGIN
+            f = CONTACT_FORCE * delta / dist[:, None] * penetration[:, None]
+            if self._entity_movable(a):
+                force[:, a] = f + force[:, a]
+            if self._entity_movable(b):
+                force[:, b] = -f + force[:, b]
+        moving = np.flatnonzero(self._movable)  # only agents move in these scenarios; mass 1
+        self.pos[:, moving] += self.vel[:, moving] * DT
+        self.vel[:, moving] = self.vel[:, moving] * (1 - DAMPING)
+        self.vel[:, moving] += (force[:, moving] / 1.0) * DT
+
+    def _entity_movable(self, e: int) -> bool:
+        return e < self.n_agents and bool(self.scenario.movable[e])
+
+    def _observe(self) -> OrderedDict[str, np.ndarray]:
+        return OrderedDict(
+            (name, obs.astype(np.float32))
+            for name, obs in zip(self.agent_spec.names, self.scenario.observations(self))
+        )
+
+    # -- VecEnv API --------------------------------------------------------------------------------------
+    def reset(self) -> OrderedDict[str, np.ndarray]:
+        if self._seeds[0] is not None:
+            self._rng = np.random.default_rng(self._seeds[0])
+        self._reset_seeds()
+        self._reset_options()
+        self._reset_copies(self.rows)
+        self._obs = self._observe()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.num_envs, -1)
+
+    def step_wait(self):
+        if self._obs is None:
+            raise RuntimeError("step() called before reset()")
+        sc = self.scenario
+        self._physics(self._apply_actions(self._actions))
+        self.steps += 1
+        agent_rewards = sc.rewards(self)
+        if sc.has_success:
+            success = sc.success(self)
+            agent_rewards = agent_rewards + np.where(success, SUCCESS_BONUS, 0.0)[:, None]
+            terminated = success
+            truncated = ~success & (self.steps >= self.max_episode_steps)
+        else:
+            truncated = self.steps >= self.max_episode_steps
+            # mpe2 checks the time limit first: a terminal state on the last step is a truncation.
+            terminated = sc.terminal(self) & ~truncated if sc.terminate_on_success else np.zeros_like(truncated)
+        rewards = agent_rewards.mean(axis=1)
+        self.episode_returns += agent_rewards
+        self.episode_mean_returns += rewards
+        dones = terminated | truncated
+        obs = self._observe()
+        infos: list[dict[str, Any]] = [{"agent_rewards": r} for r in agent_rewards]
+        done_idx = np.flatnonzero(dones)
+        if len(done_idx):
+            now = time.time()
+            for k in done_idx:
+                info = infos[k]
+                info["agent_returns"] = self.episode_returns[k].copy()
+                info["terminal_observation"] = OrderedDict((name, o[k].copy()) for name, o in obs.items())
+                info["TimeLimit.truncated"] = bool(truncated[k])
+                episode = {
+                    "r": round(float(self.episode_mean_returns[k]), 6),
+                    "l": int(self.steps[k]),
+                    "t": round(now - self.episode_starts[k], 6),
+                }
+                if sc.has_success:
+                    info["is_success"] = bool(terminated[k])
+                    episode["is_success"] = info["is_success"]
+                info["episode"] = episode
+            self._reset_copies(done_idx)
+            fresh = self._observe()
+            for name in obs:
+                obs[name][done_idx] = fresh[name][done_idx]
+        self._obs = obs
+        return obs, rewards.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        value = getattr(self, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError(f"the copies of a {type(self).__name__} share their attributes; cannot set {attr_name!r}")
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        method = getattr(self, method_name)
+        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self):
+        raise NotImplementedError("the batched backend does not render; use make_vec_env(..., backend='mpe2')")
+
+    # -- state (checkpoints, parity tests) ----------------------------------------------------------------
+    _STATE = ("pos", "vel", "comm", "goals", "steps", "episode_returns", "episode_mean_returns", "episode_starts")
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue exactly from here: the copies' worlds, counters and the generator."""
+        state = {key: getattr(self, key).copy() for key in self._STATE}
+        state["rng"] = copy.deepcopy(self._rng.bit_generator.state)
+        state["obs"] = copy.deepcopy(self._obs)
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        for key in self._STATE:
+            if state[key].shape != getattr(self, key).shape:
+                raise ValueError(
+                    f"state {key!r} has shape {state[key].shape}, this env {getattr(self, key).shape} "
+                    f"(n_envs={self.num_envs})"
+                )
+            setattr(self, key, state[key].copy())
+        self._rng.bit_generator.state = copy.deepcopy(state["rng"])
+        self._obs = copy.deepcopy(state["obs"])
+
+    def load_world(self, k: int, world: Any, steps: int = 0) -> OrderedDict[str, np.ndarray]:
+        """Put the state of an mpe2 ``World`` (e.g. ``ParticleTaskEnv.world``) into copy ``k``.
+
+        :return: the observations of all copies afterwards
+        """
+        entities = world.agents + world.landmarks
+        if len(entities) != self.n_entities:
+            raise ValueError(f"the world has {len(entities)} entities, this task {self.n_entities}")
+        self.pos[k] = [e.state.p_pos for e in entities]
+        self.vel[k] = [e.state.p_vel for e in entities]
+        self.comm[k] = [a.state.c for a in world.agents]
+        goals = self.scenario.goals_from_world(world)
+        self.goals[k, : len(goals)] = goals
+        self.steps[k] = steps
+        self.episode_returns[k] = 0.0
+        self.episode_mean_returns[k] = 0.0
+        self._obs = self._observe()
+        return self._obs
