@@ -107,8 +107,11 @@ def test_parity_of_spread_collisions_when_agents_crowd():
         return policy
 
     _run_parity("simple_spread_v3", crowd, episodes=2)
-    _run_parity("spread", lambda: (lambda obs: {n: np.r_[np.float32([0, 0, 0, 0, 0]), np.full(5, 0.2, np.float32)]
-                                                for n in spec.names}), episodes=1)
+    _run_parity(
+        "spread",
+        lambda: lambda obs: {n: np.r_[np.float32([0, 0, 0, 0, 0]), np.full(5, 0.2, np.float32)] for n in spec.names},
+        episodes=1,
+    )
 
 
 @pytest.mark.parametrize(

@@ -41,6 +41,11 @@ def flat_params(module: th.nn.Module) -> th.Tensor:
     return th.cat([p.detach().flatten() for p in module.parameters()])
 
 
+def agent_models(policy) -> dict:
+    """``{"i_j": agent i's model of agent j}``."""
+    return {f"{i}_{j}": policy.agent_model(i, j) for i, j in policy.model_pairs}
+
+
 # -- construction ------------------------------------------------------------------------------------------
 def test_policy_aliases_and_bad_policy():
     assert MADDPG.policy_aliases["MlpPolicy"] is MlpPolicy
@@ -217,11 +222,11 @@ def test_gradient_clipping_per_agent():
     total, _, _ = model.critic_loss(batch)
     model.policy.critic_optimizer.zero_grad()
     total.backward()
-    norms_before = [th.norm(th.stack([p.grad.norm() for p in c.parameters()])).item() for c in model.policy.critics]
+    norms_before = [th.norm(th.stack([g.norm() for g in c.grads()])).item() for c in model.policy.critics]
     assert min(norms_before) > 0.5
     model._clip(model.policy.critics)
     for critic in model.policy.critics:
-        norm = th.norm(th.stack([p.grad.norm() for p in critic.parameters()])).item()
+        norm = th.norm(th.stack([g.norm() for g in critic.grads()])).item()
         assert norm == pytest.approx(0.5, rel=1e-4)
 
 
@@ -243,12 +248,12 @@ def test_agent_model_loss_by_hand():
 def test_all_agent_models_train_and_improve():
     model = small_model("spread", use_agent_models=True, model_gradient_steps=10, learning_starts=0)
     model.learn(200)
-    before = {k: flat_params(m).clone() for k, m in model.policy.agent_models.items()}
+    before = {k: flat_params(m).clone() for k, m in agent_models(model.policy).items()}
     assert len(before) == 6  # 3 agents x 2 models each
     first = model._train_agent_models()
     for _ in range(10):
         last = model._train_agent_models()
-    for key, module in model.policy.agent_models.items():
+    for key, module in agent_models(model.policy).items():
         assert not th.equal(before[key], flat_params(module)), f"model {key} was not trained"
     for name in model.agent_spec.names:
         assert f"{name}/model_loss" in last and f"{name}/model_kl" in last
@@ -262,9 +267,9 @@ def test_thesis_code_compat_trains_only_the_first_model():
     model = small_model("spread", use_agent_models=True, thesis_code_compat=True, learning_starts=0)
     assert model._model_pairs() == [(0, 1), (1, 0), (2, 0)]
     model.learn(200)
-    before = {k: flat_params(m).clone() for k, m in model.policy.agent_models.items()}
+    before = {k: flat_params(m).clone() for k, m in agent_models(model.policy).items()}
     model._train_agent_models()
-    changed = {k for k, m in model.policy.agent_models.items() if not th.equal(before[k], flat_params(m))}
+    changed = {k for k, m in agent_models(model.policy).items() if not th.equal(before[k], flat_params(m))}
     assert changed == {"0_1", "1_0", "2_0"}
 
 
@@ -459,8 +464,8 @@ def test_tensorboard_tags(tmp_path):
 
 def test_local_critics_are_independent_ddpg():
     model = small_model(critic_inputs="local")
-    assert model.policy.critics[0][0].in_features == 3 + 3
-    assert model.policy.critics[1][0].in_features == 11 + 5
+    assert model.policy.critics[0].in_features == 3 + 3
+    assert model.policy.critics[1].in_features == 11 + 5
     model.learn(200)
 
 

@@ -35,7 +35,7 @@ def test_aliases_defaults_and_architecture():
     assert critic.encoder[0].in_features == 81 + 30 and critic.encoder[0].out_features == 64
     assert critic.lstm.hidden_size == 64 and critic.head.out_features == 1
     assert model.replay_buffer.n_episodes == 50_000 and model.replay_buffer.max_episode_steps == 25
-    assert model.policy.actors[0][0].in_features == 27  # actors stay feedforward
+    assert model.policy.actors[0].in_features == 27  # actors stay feedforward
     with pytest.raises(ValueError, match="unknown policy 'MlpPolicy'.*MlpLstm"):
         RecMADDPG("MlpPolicy", "spread")
 
@@ -154,6 +154,15 @@ def _episode_batch(model, n_episodes=6):
     return model.replay_buffer.episodes(np.flatnonzero(model.replay_buffer.lengths > 0)[:n_episodes])
 
 
+def _loop_target_actions(model, i, next_obs_view):
+    """Agent i's joint next action, one agent at a time (the unbatched reference of ``_target_actions``)."""
+    policy, parts = model.policy, []
+    for j in range(model.agent_spec.n_agents):
+        net = policy.agent_model(i, j) if (model.use_agent_models and j != i) else policy.actors_target[j]
+        parts.append(policy.to_action(j, net(next_obs_view[..., policy.obs_slices[j]])))
+    return th.cat(parts, dim=-1)
+
+
 def _loop_targets(model, batch, compat):
     """Eq 3.3 by a plain loop over episodes and steps with the critic's one-step function."""
     policy = model.policy
@@ -167,7 +176,7 @@ def _loop_targets(model, batch, compat):
                 hc, cc = critic.h0[None], critic.c0[None]
                 for t in range(length):
                     nxt = batch.next_obs[i, b, t][None]
-                    a_next = model._target_actions(i, nxt)
+                    a_next = _loop_target_actions(model, i, nxt)
                     x_next = policy.critic_input(i, nxt, a_next)
                     if compat:
                         q_next, hc, cc = critic.step(x_next, hc, cc)

@@ -183,10 +183,15 @@ def test_qerror_on_a_toy_case_with_known_returns(algo):
     np.testing.assert_allclose(qerror.discounted_returns(np.ones((5, 2)), 0.95)[:, 0], returns)
     episodes = qerror.collect_episodes(model, env)
     assert len(episodes) == 3 and all(len(ep["actions"]) == 5 and len(ep["obs"]) == 6 for ep in episodes)
-    for critic in model.policy.critics:  # a critic that predicts the constant 2.0 everywhere
-        head = critic[-1] if algo is MADDPG else critic.head
-        th.nn.init.zeros_(head.weight)
-        th.nn.init.constant_(head.bias, 2.0)
+    critics = model.policy.critics  # critics that predict the constant 2.0 everywhere
+    heads = (
+        [(critics.weights[-1], critics.biases[-1])]
+        if algo is MADDPG
+        else [(c.head.weight, c.head.bias) for c in critics]
+    )
+    for weight, bias in heads:
+        th.nn.init.zeros_(weight)
+        th.nn.init.constant_(bias, 2.0)
     mse, by_steps = qerror.q_errors(model, episodes)
     assert mse == pytest.approx(np.mean((returns - 2.0) ** 2), rel=1e-5)
     # steps until the end: 0 is the last step (R = 1), 4 the first

@@ -35,6 +35,7 @@ from sb3_marl.common.distributions import (
 from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, get_max_episode_steps, make_vec_env
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
 from sb3_marl.common.policies import CRITIC_INPUTS, MultiAgentPolicy
+from sb3_marl.common.stacked import StackedMLP
 
 SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
 
@@ -340,8 +341,11 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         return self
 
     # -- training ----------------------------------------------------------------------------------------
-    def _clip(self, modules: th.nn.ModuleList) -> None:
+    def _clip(self, modules: th.nn.Module) -> None:
         """Clip each agent's gradient norm separately (each agent is its own learner)."""
+        if isinstance(modules, StackedMLP):
+            modules.clip_grad_norm_(self.max_grad_norm)
+            return
         for module in modules:
             th.nn.utils.clip_grad_norm_(module.parameters(), self.max_grad_norm)
 
@@ -369,7 +373,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
     def _agent_model_loss(
         self, i: int, j: int, obs_view: th.Tensor, act_view: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
-        """Eq 2.27 / 3.7: ``-log p(a_obs | o_obs) - coef * H`` of agent i's model of agent j; also its logits."""
+        """Eq 2.27 / 3.7: ``-log p(a_obs | o_obs) - coef * H`` of agent i's model of agent j; also its logits.
+        (One model at a time: the reference for :meth:`_agent_model_losses`, and the path of Box agents.)"""
         policy, spec = self.policy, self.agent_spec
         logits = policy.agent_model(i, j)(obs_view[:, policy.obs_slices[j]])
         target = act_view[:, policy.act_slices[j]]
@@ -381,37 +386,57 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         entropy = categorical_entropy_split(logits, split).mean()
         return nll - self.model_entropy_coef * entropy, logits
 
+    def _agent_model_losses(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
+        """Eq 2.27 / 3.7 for every agent model (i, j) at once, from agent i's view of the batch.
+
+        :return: the losses ``(pairs,)`` in ``policy.model_pairs`` order and the logits ``(pairs, B, act_max)``
+        """
+        policy = self.policy
+        if not policy.all_simplex:
+            losses, logits = zip(
+                *(self._agent_model_loss(i, j, batch.obs[i], batch.actions[i]) for i, j in policy.model_pairs)
+            )
+            width = max(lg.shape[-1] for lg in logits)
+            return th.stack(losses), th.stack([th.nn.functional.pad(lg, (0, width - lg.shape[-1])) for lg in logits])
+        layout = policy.model_layout.to(batch.obs.device)
+        logits = policy.agent_models(policy.model_obs(batch.obs))
+        targets = policy.model_targets(batch.actions)
+        log_prob = layout.per_member(layout.relaxed_log_prob(logits, targets, temperature=1.0))
+        entropy = layout.per_member(layout.entropy(logits))
+        return -log_prob.mean(1) - self.model_entropy_coef * entropy.mean(1), logits
+
     def _train_agent_models(self) -> dict[str, float]:
-        """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view."""
+        """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view, all
+        agent models in one batched pass per step."""
         policy, spec = self.policy, self.agent_spec
         pairs = self._model_pairs()
         if policy.model_optimizer is None or not pairs or self.model_gradient_steps == 0:
             return {}
-        stats: dict[str, float] = {}
-        for step in range(self.model_gradient_steps):
+        # Members outside `pairs` (thesis_code_compat) get zero gradients: Adam leaves them untouched.
+        trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32, device=self.device)
+        for _ in range(self.model_gradient_steps):
             batch = self._sample_model_batch()
-            obs_views, act_views = batch.obs, batch.actions
-            losses, logits = {}, {}
-            for i, j in pairs:
-                losses[(i, j)], logits[(i, j)] = self._agent_model_loss(i, j, obs_views[i], act_views[i])
+            losses, logits = self._agent_model_losses(batch)
             policy.model_optimizer.zero_grad()
-            th.stack(list(losses.values())).sum().backward()
+            (losses * trained).sum().backward()
             policy.model_optimizer.step()
-            if step == self.model_gradient_steps - 1:
-                with th.no_grad():
-                    for (i, j), loss in losses.items():
-                        name_i, name_j = spec.names[i], spec.names[j]
-                        stats[f"{name_i}/model_{name_j}/loss"] = loss.item()
-                        if spec.action_kinds[j] != BOX:
-                            split = spec.action_splits[j]
-                            # The true policy at the true observation vs the model at the observed one.
-                            true_logits = policy.actors[j](obs_views[j][:, policy.obs_slices[j]])
-                            stats[f"{name_i}/model_{name_j}/kl"] = (
-                                categorical_kl_split(true_logits, logits[(i, j)], split).mean().item()
-                            )
-                            stats[f"{name_i}/model_{name_j}/argmax_agreement"] = argmax_agreement_split(
-                                true_logits, logits[(i, j)], split
-                            ).item()
+        stats: dict[str, float] = {}
+        with th.no_grad():  # statistics of the last step
+            for k, (i, j) in enumerate(policy.model_pairs):
+                if (i, j) not in pairs:
+                    continue
+                name_i, name_j = spec.names[i], spec.names[j]
+                stats[f"{name_i}/model_{name_j}/loss"] = losses[k].item()
+                if spec.action_kinds[j] != BOX:
+                    split, dim = spec.action_splits[j], spec.action_dims[j]
+                    # The true policy at the true observation vs the model at the observed one.
+                    true_logits = policy.actors[j](batch.obs[j][:, policy.obs_slices[j]])
+                    stats[f"{name_i}/model_{name_j}/kl"] = (
+                        categorical_kl_split(true_logits, logits[k, :, :dim], split).mean().item()
+                    )
+                    stats[f"{name_i}/model_{name_j}/argmax_agreement"] = argmax_agreement_split(
+                        true_logits, logits[k, :, :dim], split
+                    ).item()
         for i, name in enumerate(spec.names):
             own = [(i, j) for (a, j) in pairs if a == i]
             if own:
@@ -424,16 +449,23 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
                     stats[f"{name}/model_kl"] = float(np.mean(kls))
         return stats
 
-    def _target_actions(self, i: int, next_obs_view: th.Tensor) -> th.Tensor:
-        """The joint next action of agent i's target (eq 2.26 / 2.28): its own target actor on its own next
-        observation, and for every other agent j its model of j (with agent models) or j's target actor, both
-        on agent i's view of o_j; softmax probabilities (deterministic), as in the thesis code."""
+    def _target_actions(self, next_obs_views: th.Tensor) -> th.Tensor:
+        """Every agent's joint next action (eq 2.26 / 2.28): its own target actor on its own next observation,
+        and for every other agent j its model of j (with agent models) or j's target actor, both on agent i's view
+        of o_j; softmax probabilities (deterministic), as in the thesis code.
+
+        :param next_obs_views: ``(n, ..., joint_obs)``, agent i's view first
+        :return: ``(n, ..., joint_action)``
+        """
         policy = self.policy
-        parts = []
-        for j in range(self.agent_spec.n_agents):
-            net = policy.agent_model(i, j) if (self.use_agent_models and j != i) else policy.actors_target[j]
-            parts.append(policy.to_action(j, net(next_obs_view[..., policy.obs_slices[j]])))
-        return th.cat(parts, dim=-1)
+        n = self.agent_spec.n_agents
+        # target actor j on view i's o_j for every (j, i): (n_j, n_i, ..., act_max)
+        views = next_obs_views.unsqueeze(0).expand(n, *next_obs_views.shape)
+        logits = policy.actors_target(policy.own_obs(views))
+        if self.use_agent_models and policy.agent_models is not None:
+            logits = logits.clone()
+            logits[policy._model_agent, policy._model_view] = policy.agent_models(policy.model_obs(next_obs_views))
+        return policy.joint_actions(logits)
 
     def _update(self, batch_size: int) -> dict[str, float]:
         """One update round of all agents; returns the statistics to log."""

@@ -19,20 +19,40 @@ from torch import nn
 
 from sb3_marl.common.agents import BOX, AgentSpec
 from sb3_marl.common.distributions import gumbel_softmax_split, softmax_split
+from sb3_marl.common.stacked import SegmentedSimplex, StackedMember, StackedMLP
 
 CRITIC_INPUTS = ("joint", "local")
 
 
-def mlp(
-    input_dim: int, output_dim: int, net_arch: list[int], activation_fn: type[nn.Module] = nn.ReLU
-) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    last = input_dim
-    for width in net_arch:
-        layers += [nn.Linear(last, width), activation_fn()]
-        last = width
-    layers.append(nn.Linear(last, output_dim))
-    return nn.Sequential(*layers)
+def _bounds(sl: slice) -> tuple[int, int]:
+    return sl.start, sl.stop
+
+
+def _slice_index(slices: list[slice], width: int, pad: int) -> th.Tensor:
+    """``(members, width)``: the entries of each member's slice, then ``pad`` (the zero column) up to ``width``."""
+    rows = []
+    for sl in slices:
+        row = list(range(sl.start, sl.stop))
+        rows.append(row + [pad] * (width - len(row)))
+    return th.tensor(rows, dtype=th.long)
+
+
+def _slice_mask(slices: list[slice], dim: int) -> th.Tensor:
+    mask = th.zeros(len(slices), dim)
+    for i, sl in enumerate(slices):
+        mask[i, sl] = 1.0
+    return mask
+
+
+def _valid_mask(dims: tuple[int, ...], width: int) -> th.Tensor:
+    return (th.arange(width).unsqueeze(0) < th.tensor(dims).unsqueeze(1)).float()
+
+
+def _gather_last(x: th.Tensor, index: th.Tensor) -> th.Tensor:
+    """``x`` ``(G, ..., D)``, ``index`` ``(G, W)`` with entries in ``[0, D]`` (``D``: zero) -> ``(G, ..., W)``."""
+    padded = th.cat([x, x.new_zeros((*x.shape[:-1], 1))], dim=-1)
+    shape = (index.shape[0], *([1] * (x.dim() - 2)), index.shape[1])
+    return th.gather(padded, -1, index.reshape(shape).expand(*x.shape[:-1], index.shape[1]))
 
 
 class MultiAgentPolicy(BasePolicy):
@@ -100,43 +120,84 @@ class MultiAgentPolicy(BasePolicy):
         self._build(lr_schedule)
 
     # -- construction ----------------------------------------------------------------------------------
-    def make_actor(self, i: int) -> nn.Module:
-        return mlp(self.agent_spec.obs_dims[i], self.agent_spec.action_dims[i], self.net_arch, self.activation_fn)
-
     def critic_input_dim(self, i: int) -> int:
         spec = self.agent_spec
         if self.critic_inputs == "local":
             return spec.obs_dims[i] + spec.action_dims[i]
         return spec.joint_obs_dim + spec.joint_action_dim
 
-    def make_critic(self, i: int) -> nn.Module:
-        return mlp(self.critic_input_dim(i), 1, self.net_arch, self.activation_fn)
+    def make_actors(self) -> StackedMLP:
+        """All agents' actors as one stacked network (member i: ``o_i -> logits of a_i``)."""
+        spec = self.agent_spec
+        return StackedMLP(spec.obs_dims, spec.action_dims, self.net_arch, self.activation_fn)
+
+    def make_critics(self) -> nn.Module:
+        """All agents' critics: one stacked MLP (member i: agent i's view of ``(o, a) -> Q_i``)."""
+        n = self.agent_spec.n_agents
+        return StackedMLP([self.critic_input_dim(i) for i in range(n)], [1] * n, self.net_arch, self.activation_fn)
 
     def _build(self, lr_schedule: Schedule) -> None:
-        n = self.agent_spec.n_agents
-        self.actors = nn.ModuleList([self.make_actor(i) for i in range(n)])
-        self.actors_target = nn.ModuleList([self.make_actor(i) for i in range(n)])
-        self.critics = nn.ModuleList([self.make_critic(i) for i in range(n)])
-        self.critics_target = nn.ModuleList([self.make_critic(i) for i in range(n)])
+        spec = self.agent_spec
+        n = spec.n_agents
+        self.actors = self.make_actors()
+        self.actors_target = self.make_actors()
+        self.critics = self.make_critics()
+        self.critics_target = self.make_critics()
         self.actors_target.load_state_dict(self.actors.state_dict())
         self.critics_target.load_state_dict(self.critics.state_dict())
         self.actors_target.requires_grad_(False)
         self.critics_target.requires_grad_(False)
-        # foreach Adam: one fused step over the many small tensors of all agents.
+        # foreach Adam: one fused step over the few stacked tensors of all agents.
         kwargs = {"foreach": True, **(self.optimizer_kwargs or {})}
         self.actor_optimizer = self.optimizer_class(self.actors.parameters(), lr=lr_schedule(1), **kwargs)
         self.critic_optimizer = self.optimizer_class(self.critics.parameters(), lr=self.critic_lr, **kwargs)
-        # agent_models[f"{i}_{j}"]: agent i's model of agent j's policy (same net as agent j's actor).
-        self.agent_models = nn.ModuleDict(
-            {f"{i}_{j}": self.make_actor(j) for i in range(n) for j in range(n) if i != j}
-            if self.use_agent_models
-            else {}
+        #: (i, j): agent i's model of agent j's policy (same net as agent j's actor), member k of agent_models
+        self.model_pairs: tuple[tuple[int, int], ...] = tuple(
+            (i, j) for i in range(n) for j in range(n) if i != j and self.use_agent_models
+        )
+        self.agent_models = (
+            StackedMLP(
+                [spec.obs_dims[j] for _, j in self.model_pairs],
+                [spec.action_dims[j] for _, j in self.model_pairs],
+                self.net_arch,
+                self.activation_fn,
+            )
+            if self.model_pairs
+            else None
         )
         self.model_optimizer = (
             self.optimizer_class(self.agent_models.parameters(), lr=self.model_lr, **kwargs)
-            if self.use_agent_models and len(self.agent_models) > 0
+            if self.agent_models is not None
             else None
         )
+        # Index tables of the batched paths: which joint-vector entries feed which stacked member.
+        obs_max, act_max = max(spec.obs_dims), max(spec.action_dims)
+        self.all_simplex = all(kind != BOX for kind in spec.action_kinds)
+        self.action_layout = SegmentedSimplex(spec.action_splits, act_max)
+        self.register_buffer("_own_obs_index", _slice_index(self.obs_slices, obs_max, spec.joint_obs_dim))
+        self.register_buffer("_own_act_mask", _slice_mask(self.act_slices, spec.joint_action_dim))
+        self.register_buffer("_logit_valid", _valid_mask(spec.action_dims, act_max))
+        if self.model_pairs:
+            self.model_layout = SegmentedSimplex([spec.action_splits[j] for _, j in self.model_pairs], act_max)
+            self.register_buffer("_model_view", th.tensor([i for i, _ in self.model_pairs], dtype=th.long))
+            self.register_buffer("_model_agent", th.tensor([j for _, j in self.model_pairs], dtype=th.long))
+            self.register_buffer(
+                "_model_obs_index",
+                _slice_index([self.obs_slices[j] for _, j in self.model_pairs], obs_max, spec.joint_obs_dim),
+            )
+            # entries of the concatenated model targets in the flattened (view, joint action) of a batch
+            flat = [
+                i * spec.joint_action_dim + k for i, j in self.model_pairs for k in range(*_bounds(self.act_slices[j]))
+            ]
+            self.register_buffer("_model_target_index", th.tensor(flat, dtype=th.long))
+        if self.critic_inputs == "local":
+            dims = [spec.obs_dims[i] + spec.action_dims[i] for i in range(n)]
+            index = []
+            for i in range(n):
+                own = list(range(*_bounds(self.obs_slices[i])))
+                own += [spec.joint_obs_dim + k for k in range(*_bounds(self.act_slices[i]))]
+                index.append(own + [spec.joint_obs_dim + spec.joint_action_dim] * (max(dims) - len(own)))
+            self.register_buffer("_local_critic_index", th.tensor(index, dtype=th.long))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -154,8 +215,11 @@ class MultiAgentPolicy(BasePolicy):
         return data
 
     # -- actions -----------------------------------------------------------------------------------------
-    def agent_model(self, i: int, j: int) -> nn.Module:
-        return self.agent_models[f"{i}_{j}"]
+    def agent_model(self, i: int, j: int) -> StackedMember:
+        """Agent i's model of agent j's policy."""
+        if (i, j) not in self.model_pairs:
+            raise KeyError(f"no model of agent {j} for agent {i} (use_agent_models={self.use_agent_models})")
+        return self.agent_models[self.model_pairs.index((i, j))]
 
     def box_action(self, i: int, raw: th.Tensor) -> th.Tensor:
         low, high = getattr(self, f"_box_low_{i}"), getattr(self, f"_box_high_{i}")
@@ -176,6 +240,43 @@ class MultiAgentPolicy(BasePolicy):
             return gumbel_softmax_split(logits, spec.action_splits[i], self.gumbel_temperature)
         return softmax_split(logits, spec.action_splits[i])
 
+    def joint_actions(self, logits: th.Tensor, explore: bool = False) -> th.Tensor:
+        """The joint action ``(..., joint_action_dim)`` from all agents' stacked logits ``(n, ..., act_max)``:
+        one batched softmax (or Gumbel-Softmax sample) over every sub-space of every agent."""
+        if self.all_simplex:
+            layout = self.action_layout.to(logits.device)
+            if explore:
+                return layout.gumbel_softmax(logits, self.gumbel_temperature)
+            return layout.softmax(logits)
+        dims = self.agent_spec.action_dims
+        return th.cat([self.to_action(i, logits[i, ..., : dims[i]], explore) for i in range(len(dims))], dim=-1)
+
+    def own_obs(self, obs_views: th.Tensor) -> th.Tensor:
+        """Each agent's own observation from its view ``(n, ..., joint_obs)`` -> ``(n, ..., obs_max)`` (zero-padded),
+        the actors' stacked input."""
+        return _gather_last(obs_views, self._own_obs_index)
+
+    def model_obs(self, obs_views: th.Tensor) -> th.Tensor:
+        """For every agent model (i, j): agent j's observation in agent i's view -> ``(pairs, ..., obs_max)``."""
+        return _gather_last(obs_views.index_select(0, self._model_view), self._model_obs_index)
+
+    def model_targets(self, act_views: th.Tensor) -> th.Tensor:
+        """For every agent model (i, j), agent j's action in agent i's view, concatenated ``(..., sum dims)``."""
+        flat = act_views.movedim(0, -2).reshape(*act_views.shape[1:-1], -1)
+        return flat.index_select(-1, self._model_target_index)
+
+    def with_own_actions(self, act_views: th.Tensor, own_actions: th.Tensor) -> th.Tensor:
+        """Every view ``(n, ..., joint_action)`` with agent i's own entries replaced by ``own_actions`` (a joint
+        action ``(..., joint_action)``): the input of the actor loss (eq 2.24 / 3.6)."""
+        mask = self._own_act_mask.reshape(self._own_act_mask.shape[0], *([1] * (act_views.dim() - 2)), -1)
+        return act_views * (1.0 - mask) + own_actions.unsqueeze(0) * mask
+
+    def logit_sq_mean(self, logits: th.Tensor) -> th.Tensor:
+        """``mean(logits^2)`` over each agent's own outputs ``(n, ..., 1)`` (the actor-loss regularizer)."""
+        valid = self._logit_valid.reshape(logits.shape[0], *([1] * (logits.dim() - 2)), -1)
+        dims = valid.sum(-1, keepdim=True)
+        return (logits**2 * valid).sum(-1, keepdim=True) / dims
+
     def joint_obs_tensor(self, obs: PyTorchObs) -> th.Tensor:
         if isinstance(obs, dict):
             return th.cat([obs[name].float() for name in self.agent_spec.names], dim=-1)
@@ -186,11 +287,8 @@ class MultiAgentPolicy(BasePolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         joint = self.joint_obs_tensor(observation)
-        parts = [
-            self.to_action(i, self.actors[i](joint[..., self.obs_slices[i]]), explore=not deterministic)
-            for i in range(self.agent_spec.n_agents)
-        ]
-        return th.cat(parts, dim=-1)
+        stacked = self.own_obs(joint.unsqueeze(0).expand(self.agent_spec.n_agents, *joint.shape))
+        return self.joint_actions(self.actors(stacked), explore=not deterministic)
 
     # -- critic inputs ----------------------------------------------------------------------------------
     def critic_input(self, i: int, joint_obs: th.Tensor, joint_actions: th.Tensor) -> th.Tensor:
@@ -198,6 +296,14 @@ class MultiAgentPolicy(BasePolicy):
         if self.critic_inputs == "local":
             return th.cat([joint_obs[..., self.obs_slices[i]], joint_actions[..., self.act_slices[i]]], dim=-1)
         return th.cat([joint_obs, joint_actions], dim=-1)
+
+    def critic_inputs_all(self, obs_views: th.Tensor, act_views: th.Tensor) -> th.Tensor:
+        """Every agent's critic input from its view: ``(n, ..., joint_obs)``, ``(n, ..., joint_action)`` ->
+        ``(n, ..., in_max)`` (zero-padded in ``local`` mode, where the agents' inputs differ in size)."""
+        joint = th.cat([obs_views, act_views], dim=-1)
+        if self.critic_inputs == "local":
+            return _gather_last(joint, self._local_critic_index)
+        return joint
 
     def set_training_mode(self, mode: bool) -> None:
         # Called at every env step by predict(): recursing through the modules only when the mode changes

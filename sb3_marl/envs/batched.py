@@ -109,7 +109,7 @@ class SpeakerListener(BatchedScenario):
         return np.array([_landmark_index(world, world.agents[0].goal_b)])
 
     def _goal_distance(self, sim: BatchedParticleVecEnv) -> np.ndarray:
-        return _dist(sim.pos[:, 1], sim.pos[sim.rows, 2 + sim.goals[:, 0]])
+        return sim.cache("goal_dist", lambda: _dist(sim.pos[:, 1], sim.pos[sim.rows, 2 + sim.goals[:, 0]]))
 
     def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
         speaker = self.colours[sim.goals[:, 0]]
@@ -162,24 +162,16 @@ class Reference(BatchedScenario):
 
     def _goal_distances(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         """``(n, 2)``: agent i's goal_a is the other agent, its goal_b the landmark that agent must reach."""
-        return np.stack(
-            [_dist(sim.pos[:, 1 - i], sim.pos[sim.rows, 2 + sim.goals[:, i]]) for i in range(2)], axis=1
-        )
+        return sim.cache("goal_dist", lambda: _dist(sim.pos[:, 1::-1], sim.pos[sim.rows[:, None], 2 + sim.goals]))
 
     def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
-        landmarks = sim.pos[:, 2:]
-        return [
-            np.concatenate(
-                [
-                    sim.vel[:, i],
-                    (landmarks - sim.pos[:, i : i + 1]).reshape(sim.num_envs, -1),
-                    self.colours[sim.goals[:, i]],
-                    sim.comm[:, 1 - i],
-                ],
-                axis=1,
-            )
-            for i in range(2)
-        ]
+        pos, envs = sim.pos, sim.num_envs
+        obs = np.empty((envs, 2, 21), dtype=np.float32)
+        obs[:, :, 0:2] = sim.vel[:, :2]
+        obs[:, :, 2:8] = (pos[:, None, 2:, :] - pos[:, :2, None, :]).reshape(envs, 2, 6)
+        obs[:, :, 8:11] = self.colours[sim.goals]
+        obs[:, :, 11:21] = sim.comm[:, ::-1]
+        return [obs[:, 0], obs[:, 1]]
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         local = -self._goal_distances(sim)
@@ -227,17 +219,23 @@ class Spread(BatchedScenario):
 
     def _min_distances(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         """``(n, landmarks)``: each landmark's distance to its nearest agent."""
-        agents, landmarks = sim.pos[:, : self.n, None], sim.pos[:, None, self.n :]
-        return _dist(agents, landmarks).min(axis=1)
+        return sim.cache("min_dist", lambda: _dist(sim.pos[:, : self.n, None], sim.pos[:, None, self.n :]).min(axis=1))
 
     def _collisions(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         """``(n, agents, agents)``: overlapping pairs (``is_collision``), the diagonal excluded."""
         agents = sim.pos[:, : self.n]
-        dist = _dist(agents[:, :, None], agents[:, None, :])
-        limit = np.add.outer(np.asarray(self.size[: self.n]), np.asarray(self.size[: self.n]))
-        hits = dist < limit
-        hits[:, np.arange(self.n), np.arange(self.n)] = False
+        hits = _dist(agents[:, :, None], agents[:, None, :]) < 2 * self.size[0]
+        hits[:, self._diag, self._diag] = False
         return hits
+
+    @property
+    def _diag(self) -> np.ndarray:
+        return np.arange(self.n)
+
+    @property
+    def _others(self) -> np.ndarray:
+        """``(n, n - 1)``: the other agents of each agent, in world order."""
+        return np.array([[j for j in range(self.n) if j != i] for i in range(self.n)])
 
     def _global_reward(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         min_dists = self._min_distances(sim)
@@ -247,23 +245,16 @@ class Spread(BatchedScenario):
         return total
 
     def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
-        n, pos = self.n, sim.pos
-        obs = []
-        for i in range(n):
-            others = [j for j in range(n) if j != i]
-            obs.append(
-                np.concatenate(
-                    [
-                        sim.vel[:, i],
-                        pos[:, i],
-                        (pos[:, n:] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
-                        (pos[:, others] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
-                        sim.comm[:, others].reshape(sim.num_envs, -1),
-                    ],
-                    axis=1,
-                )
-            )
-        return obs
+        n, pos, envs = self.n, sim.pos, sim.num_envs
+        rel = pos[:, None, :, :] - pos[:, :n, None, :]  # (envs, agent, entity, 2): entity minus agent
+        others = self._others
+        obs = np.empty((envs, n, 4 + 2 * n + 4 * (n - 1)), dtype=np.float32)
+        obs[:, :, 0:2] = sim.vel[:, :n]
+        obs[:, :, 2:4] = pos[:, :n]
+        obs[:, :, 4 : 4 + 2 * n] = rel[:, :, n:].reshape(envs, n, 2 * n)
+        obs[:, :, 4 + 2 * n : 2 + 4 * n] = rel[:, self._diag[:, None], others].reshape(envs, n, 2 * (n - 1))
+        obs[:, :, 2 + 4 * n :] = sim.comm[:, others].reshape(envs, n, 2 * (n - 1))
+        return [obs[:, i] for i in range(n)]
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         local = -self._collisions(sim).sum(axis=2).astype(np.float64)
@@ -288,23 +279,13 @@ class SpreadTask(Spread):
         self.colours = np.full((3, 3), 0.25)
 
     def observations(self, sim: BatchedParticleVecEnv) -> list[np.ndarray]:
-        n, pos = self.n, sim.pos
-        colours = np.broadcast_to(self.colours.reshape(1, -1), (sim.num_envs, self.colours.size))
-        obs = []
-        for i in range(n):
-            others = [j for j in range(n) if j != i]
-            obs.append(
-                np.concatenate(
-                    [
-                        sim.vel[:, i],
-                        (pos[:, n:] - pos[:, i : i + 1]).reshape(sim.num_envs, -1),
-                        colours,
-                        sim.comm[:, others].reshape(sim.num_envs, -1),
-                    ],
-                    axis=1,
-                )
-            )
-        return obs
+        n, pos, envs = self.n, sim.pos, sim.num_envs
+        obs = np.empty((envs, n, 2 + 2 * n + 3 * n + self.dim_c * (n - 1)), dtype=np.float32)
+        obs[:, :, 0:2] = sim.vel[:, :n]
+        obs[:, :, 2 : 2 + 2 * n] = (pos[:, None, n:, :] - pos[:, :n, None, :]).reshape(envs, n, 2 * n)
+        obs[:, :, 2 + 2 * n : 2 + 5 * n] = self.colours.reshape(-1)
+        obs[:, :, 2 + 5 * n :] = sim.comm[:, self._others].reshape(envs, n, -1)
+        return [obs[:, i] for i in range(n)]
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         pairs = np.triu(self._collisions(sim)).sum(axis=(1, 2))
@@ -399,13 +380,21 @@ class BatchedParticleVecEnv(VecEnv):
             self.seed(seed)
         # Where each agent's action entries sit in the joint action.
         self._action_slices = self.agent_spec.action_slices()
-        self._movable = np.array(sc.movable)
-        self._collide_pairs = [
-            (a, b)
-            for a in range(self.n_entities)
-            for b in range(a + 1, self.n_entities)
-            if sc.collide[a] and sc.collide[b]
-        ]
+        self._cache: dict[str, np.ndarray] = {}
+        movable = [i for i, m in enumerate(sc.movable) if m]
+        # a slice where the movable agents are contiguous (a view, no copy), else their indices
+        self._moving = (
+            slice(movable[0], movable[-1] + 1) if movable == list(range(movable[0], movable[-1] + 1)) else movable
+        )
+        self._uniform_agents = len(set(zip(sc.movable, sc.silent, self.agent_spec.action_dims))) == 1
+        colliders = [e for e in range(self.n_entities) if sc.collide[e]]
+        self._colliders = np.array(colliders, dtype=np.int64)
+        self._collider_diag = np.arange(len(colliders))
+        sizes = np.array([sc.size[e] for e in colliders])
+        self._contact_dist = np.add.outer(sizes, sizes)
+        # contacts only push movable entities (the agents); landmarks here never move
+        self._collider_movable = np.array([k for k, e in enumerate(colliders) if self._entity_movable(e)], dtype=int)
+        self._collider_agents = self._colliders[self._collider_movable]
 
     # -- simulation ------------------------------------------------------------------------------------
     def _reset_copies(self, idx: np.ndarray) -> None:
@@ -423,42 +412,64 @@ class BatchedParticleVecEnv(VecEnv):
         sc = self.scenario
         actions = np.clip(actions.astype(np.float32, copy=False), self.action_space.low, self.action_space.high)
         force = np.zeros((self.num_envs, self.n_agents, 2))
+        if self._uniform_agents:  # every agent has the same layout: one reshape, no loop
+            a = actions.reshape(self.num_envs, self.n_agents, -1)
+            if sc.movable[0]:
+                force[..., 0] = a[..., 2] - a[..., 1]
+                force[..., 1] = a[..., 4] - a[..., 3]
+                force *= SENSITIVITY
+                a = a[..., MOVE_DIM:]
+            # World.update_agent_state: the utterance is the action itself (no comm noise), zeros when silent.
+            if not sc.silent[0]:
+                self.comm[:] = a
+            return force
         for i, sl in enumerate(self._action_slices):
             a = actions[:, sl]
             if sc.movable[i]:
-                force[:, i, 0] = (a[:, 2] - a[:, 1]).astype(np.float64) * SENSITIVITY
-                force[:, i, 1] = (a[:, 4] - a[:, 3]).astype(np.float64) * SENSITIVITY
+                force[:, i, 0] = a[:, 2] - a[:, 1]
+                force[:, i, 1] = a[:, 4] - a[:, 3]
+                force[:, i] *= SENSITIVITY
                 a = a[:, MOVE_DIM:]
-            # World.update_agent_state: the utterance is the action itself (no comm noise), zeros when silent.
-            self.comm[:, i] = 0.0 if sc.silent[i] else a
+            if not sc.silent[i]:
+                self.comm[:, i] = a
         return force
 
     def _physics(self, agent_force: np.ndarray) -> None:
-        """``World.apply_environment_force`` and ``World.integrate_state`` over all copies."""
-        sc = self.scenario
-        force = np.zeros((self.num_envs, self.n_entities, 2))
-        force[:, : self.n_agents] = agent_force
-        for a, b in self._collide_pairs:
-            delta = self.pos[:, a] - self.pos[:, b]
-            dist = np.sqrt(np.sum(np.square(delta), axis=1))
-            penetration = np.logaddexp(0, -(dist - (sc.size[a] + sc.size[b])) / CONTACT_MARGIN) * CONTACT_MARGIN
-            f = CONTACT_FORCE * delta / dist[:, None] * penetration[:, None]
-            if self._entity_movable(a):
-                force[:, a] = f + force[:, a]
-            if self._entity_movable(b):
-                force[:, b] = -f + force[:, b]
-        moving = np.flatnonzero(self._movable)  # only agents move in these scenarios; mass 1
-        self.pos[:, moving] += self.vel[:, moving] * DT
-        self.vel[:, moving] = self.vel[:, moving] * (1 - DAMPING)
-        self.vel[:, moving] += (force[:, moving] / 1.0) * DT
+        """``World.apply_environment_force`` and ``World.integrate_state`` over all copies.
+
+        The contact forces of all colliding pairs are computed at once; each entity's force is its action plus
+        the sum over its contacts (mpe2 adds the same terms pair by pair: the sums can differ in the last bit).
+        """
+        force = agent_force
+        c = self._colliders
+        if len(c) > 1:
+            pos = self.pos[:, c]
+            delta = pos[:, :, None, :] - pos[:, None, :, :]  # (envs, a, b, 2): a minus b
+            dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
+            dist[:, self._collider_diag, self._collider_diag] = 1.0  # an entity does not collide with itself
+            penetration = np.logaddexp(0, -(dist - self._contact_dist) / CONTACT_MARGIN) * CONTACT_MARGIN
+            penetration[:, self._collider_diag, self._collider_diag] = 0.0
+            contact = (CONTACT_FORCE * delta / dist[..., None] * penetration[..., None]).sum(axis=2)
+            force = force.copy()
+            force[:, self._collider_agents] += contact[:, self._collider_movable]
+        m = self._moving  # only agents move in these scenarios; their mass is 1
+        self.pos[:, m] += self.vel[:, m] * DT
+        self.vel[:, m] = self.vel[:, m] * (1 - DAMPING) + force[:, m] * DT
+        self._cache.clear()
 
     def _entity_movable(self, e: int) -> bool:
         return e < self.n_agents and bool(self.scenario.movable[e])
 
+    def cache(self, key: str, compute: Any) -> np.ndarray:
+        """A quantity of the current state that rewards, success and observations share (cleared every step)."""
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = compute()
+        return value
+
     def _observe(self) -> OrderedDict[str, np.ndarray]:
         return OrderedDict(
-            (name, obs.astype(np.float32))
-            for name, obs in zip(self.agent_spec.names, self.scenario.observations(self))
+            (name, obs.astype(np.float32)) for name, obs in zip(self.agent_spec.names, self.scenario.observations(self))
         )
 
     # -- VecEnv API --------------------------------------------------------------------------------------

@@ -13,11 +13,6 @@ from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm
 from sb3_marl.maddpg.policies import MlpPolicy
 
 
-def masked_mean(x: th.Tensor, mask: th.Tensor) -> th.Tensor:
-    """Mean of ``x`` ``(B, L, k)`` over the valid steps only (padded steps weigh nothing)."""
-    return (x * mask).sum() / (mask.sum() * x.shape[-1]).clamp_min(1.0)
-
-
 class MADDPG(MultiAgentOffPolicyAlgorithm):
     """Multi-Agent DDPG with Gumbel-Softmax actors, centralized critics, an observation model of the other
     agents (thesis §3.1) and optional models of their policies (thesis §2.3.5).
@@ -66,56 +61,60 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i))."""
         return self.replay_buffer.sample(batch_size)
 
-    # -- the critic along a batch: feedforward here; RecMADDPG runs its recurrent critic along episodes ------
+    # -- the critic along a batch: feedforward here; RecMADDPG runs its recurrent critics along episodes -----
+    # All agents at once: inputs and outputs carry the agents on their first axis (agent i's view).
     def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples) -> th.Tensor:
-        """Mean over the batch (over valid steps only for padded episodes)."""
-        return x.mean() if batch.mask is None else masked_mean(x, batch.mask)
+        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch (over valid steps only for padded
+        episodes) -> ``(n,)``."""
+        n = x.shape[0]
+        if batch.mask is None:
+            return x.reshape(n, -1).mean(1)
+        return (x * batch.mask).reshape(n, -1).sum(1) / (batch.mask.sum() * x.shape[-1]).clamp_min(1.0)
 
-    def _q(self, i: int, batch: MultiAgentSamples) -> th.Tensor:
-        """``Q_i(o, a)`` of the stored data in agent i's view."""
-        policy = self.policy
-        return policy.critics[i](policy.critic_input(i, batch.obs[i], batch.actions[i]))
+    def _q(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
+        """``Q_i(o, a)`` of the stored data in every agent's view (``inputs`` ``(n, ..., in)``) -> ``(n, ..., 1)``."""
+        return self.policy.critics(inputs)
 
-    def _q_next(self, i: int, batch: MultiAgentSamples, next_input: th.Tensor) -> th.Tensor:
-        """``Q'_i(o', a')`` of the target critic for the critic inputs of the next steps."""
-        return self.policy.critics_target[i](next_input)
+    def _q_next(self, batch: MultiAgentSamples, next_inputs: th.Tensor) -> th.Tensor:
+        """``Q'_i(o', a')`` of the target critics for the critic inputs of the next steps."""
+        return self.policy.critics_target(next_inputs)
 
-    def _q_branch(self, i: int, batch: MultiAgentSamples, branch_input: th.Tensor) -> th.Tensor:
+    def _q_branch(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
         """``Q_i`` with agent i's stored action replaced by its current policy's (the actor loss)."""
-        return self.policy.critics[i](branch_input)
+        return self.policy.critics(branch_inputs)
 
     def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
-        """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i (eq 2.26 / 2.28; 3.3)."""
+        """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i (eq 2.26 / 2.28; 3.3).
+
+        :return: ``(n, ..., 1)``
+        """
         policy = self.policy
         with th.no_grad():
-            targets = []
-            for i in range(self.agent_spec.n_agents):
-                next_actions = self._target_actions(i, batch.next_obs[i])
-                q_next = self._q_next(i, batch, policy.critic_input(i, batch.next_obs[i], next_actions))
-                targets.append(batch.rewards[..., i : i + 1] + self.gamma * (1.0 - batch.terminated) * q_next)
-            return th.stack(targets)
+            next_actions = self._target_actions(batch.next_obs)
+            q_next = self._q_next(batch, policy.critic_inputs_all(batch.next_obs, next_actions))
+            rewards = batch.rewards.movedim(-1, 0).unsqueeze(-1)  # each agent's own reward
+            return rewards + self.gamma * (1.0 - batch.terminated) * q_next
 
-    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
-        """Eq 2.25 (3.4-3.5), summed over agents (each critic's gradient comes only from its own term)."""
+    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Eq 2.25 (3.4-3.5), summed over agents (each critic's gradient comes only from its own term).
+
+        :return: the total, and per agent the loss and the mean Q ``(n,)``
+        """
         targets = self.critic_targets(batch)
-        losses, q_values = [], []
-        for i in range(self.agent_spec.n_agents):
-            q = self._q(i, batch)
-            losses.append(self._batch_mean((q - targets[i]) ** 2, batch))
-            q_values.append(self._batch_mean(q.detach(), batch))
-        return th.stack(losses).sum(), losses, q_values
+        q = self._q(batch, self.policy.critic_inputs_all(batch.obs, batch.actions))
+        losses = self._batch_mean((q - targets) ** 2, batch)
+        return losses.sum(), losses, self._batch_mean(q.detach(), batch)
 
-    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, list[th.Tensor]]:
+    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
         """Eq 2.24 (3.6) as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits^2)``, a_-i from agent i's view."""
         policy = self.policy
-        losses = []
-        for i in range(self.agent_spec.n_agents):
-            logits = policy.actors[i](batch.obs[i][..., policy.obs_slices[i]])
-            actions = batch.actions[i].clone()
-            actions[..., policy.act_slices[i]] = policy.to_action(i, logits)
-            q = self._q_branch(i, batch, policy.critic_input(i, batch.obs[i], actions))
-            losses.append(-self._batch_mean(q, batch) + self.actor_logit_reg * self._batch_mean(logits**2, batch))
-        return th.stack(losses).sum(), losses
+        logits = policy.actors(policy.own_obs(batch.obs))
+        branch = policy.with_own_actions(batch.actions, policy.joint_actions(logits))
+        q = self._q_branch(batch, policy.critic_inputs_all(batch.obs, branch))
+        losses = -self._batch_mean(q, batch) + self.actor_logit_reg * self._batch_mean(
+            policy.logit_sq_mean(logits), batch
+        )
+        return losses.sum(), losses
 
     def _critic_step(self, batch: MultiAgentSamples) -> dict[str, Any]:
         policy = self.policy
@@ -151,5 +150,5 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         for i, name in enumerate(self.agent_spec.names):
             stats[f"{name}/critic_loss"] = results["critic_loss"][i].item()
             stats[f"{name}/actor_loss"] = results["actor_loss"][i].item()
-            stats[f"{name}/q_mean"] = results["q_mean"][i].mean().item()
+            stats[f"{name}/q_mean"] = results["q_mean"][i].item()
         return stats

@@ -81,8 +81,11 @@ class MlpLstmPolicy(MultiAgentPolicy):
         self.lstm_hidden_size = lstm_hidden_size
         super().__init__(*args, **kwargs)
 
-    def make_critic(self, i: int) -> nn.Module:
-        return RecurrentCritic(self.critic_input_dim(i), self.lstm_hidden_size)
+    def make_critics(self) -> nn.ModuleList:
+        # critic_inputs_all pads the agents' inputs to the largest: each critic reads that width (zeros beyond
+        # its own input in "local" mode, where the padding columns get no gradient).
+        width = max(self.critic_input_dim(i) for i in range(self.agent_spec.n_agents))
+        return nn.ModuleList([RecurrentCritic(width, self.lstm_hidden_size) for _ in range(self.agent_spec.n_agents)])
 
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()

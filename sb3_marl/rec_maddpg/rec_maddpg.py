@@ -53,36 +53,42 @@ class RecMADDPG(MADDPG):
         """Uniform whole episodes (eq 3.2), zero-padded with a mask."""
         return self.replay_buffer.sample_episodes(batch_size)
 
-    def _q(self, i: int, batch: MultiAgentSamples) -> th.Tensor:
+    def _q(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
         """Eq 3.4: Q along the stored episodes from the learned initial state (one LSTM pass with gradient)."""
-        policy = self.policy
-        q, _ = policy.critics[i].sequence(policy.critic_input(i, batch.obs[i], batch.actions[i]))
-        return q
+        return th.stack([critic.sequence(x)[0] for critic, x in zip(self.policy.critics, inputs)])
 
-    def _q_next(self, i: int, batch: MultiAgentSamples, next_input: th.Tensor) -> th.Tensor:
+    def _q_next(self, batch: MultiAgentSamples, next_inputs: th.Tensor) -> th.Tensor:
         """Eq 3.3. Default: the target critic's state ``h_t`` is carried along the real episode (o_1..o_t with the
         stored actions), then one step with ``(o_{t+1}, a'_{t+1})`` is branched off it for all (b, t) at once.
         ``thesis_code_compat``: the target critic is rerun from h0 over the sequence of next steps only."""
-        critic = self.policy.critics_target[i]
+        critics = self.policy.critics_target
         if self.thesis_code_compat:
-            q_next, _ = critic.sequence(next_input)
-            return q_next
-        h_all, c_all = critic.states(self.policy.critic_input(i, batch.obs[i], batch.actions[i]))
-        q_next, _, _ = critic.step(next_input, h_all[:, 1:], c_all[:, 1:])
-        return q_next
+            return th.stack([critic.sequence(x)[0] for critic, x in zip(critics, next_inputs)])
+        stored = self.policy.critic_inputs_all(batch.obs, batch.actions)
+        q_next = []
+        for critic, x, x_next in zip(critics, stored, next_inputs):
+            h_all, c_all = critic.states(x)
+            q_next.append(critic.step(x_next, h_all[:, 1:], c_all[:, 1:])[0])
+        return th.stack(q_next)
 
-    def _q_branch(self, i: int, batch: MultiAgentSamples, branch_input: th.Tensor) -> th.Tensor:
+    def _q_branch(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
         """Eq 3.6. Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at
         once. ``thesis_code_compat``: the critic is rerun along the episode with ``a_i := mu_i(o_s)`` at every step,
         its states detached between steps."""
-        critic = self.policy.critics[i]
+        critics = self.policy.critics
         if self.thesis_code_compat:
-            h, c = critic.initial_state((branch_input.shape[0],))
-            steps = []
-            for t in range(branch_input.shape[1]):
-                q_t, h, c = critic.step(branch_input[:, t], h.detach(), c.detach())
-                steps.append(q_t)
-            return th.stack(steps, dim=1)
-        h_all, c_all = critic.states(self.policy.critic_input(i, batch.obs[i], batch.actions[i]))
-        q, _, _ = critic.step(branch_input, h_all[:, :-1], c_all[:, :-1])
-        return q
+            q_all = []
+            for critic, x in zip(critics, branch_inputs):
+                h, c = critic.initial_state((x.shape[0],))
+                steps = []
+                for t in range(x.shape[1]):
+                    q_t, h, c = critic.step(x[:, t], h.detach(), c.detach())
+                    steps.append(q_t)
+                q_all.append(th.stack(steps, dim=1))
+            return th.stack(q_all)
+        stored = self.policy.critic_inputs_all(batch.obs, batch.actions)
+        q = []
+        for critic, x, x_branch in zip(critics, stored, branch_inputs):
+            h_all, c_all = critic.states(x)
+            q.append(critic.step(x_branch, h_all[:, :-1], c_all[:, :-1])[0])
+        return th.stack(q)

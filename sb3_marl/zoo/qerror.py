@@ -90,7 +90,8 @@ def q_errors(model: Any, episodes: list[dict[str, np.ndarray]], seed: int = 0) -
     batch = storage.episodes(np.arange(len(episodes)))
     model.policy.set_training_mode(False)
     with th.no_grad():
-        q = th.stack([model._q(i, batch)[..., 0] for i in range(spec.n_agents)], dim=-1).cpu().numpy()  # (B, L, n)
+        inputs = model.policy.critic_inputs_all(batch.obs, batch.actions)
+        q = model._q(batch, inputs)[..., 0].movedim(0, -1).cpu().numpy()  # (B, L, n)
     errors, by_steps_left = [], defaultdict(list)
     for k, ep in enumerate(episodes):
         steps = len(ep["actions"])

@@ -1,0 +1,249 @@
+"""Many small networks as one: per-member weights stacked along a leading axis, evaluated with batched matmuls.
+
+The agents' actors, critics, their targets and the agent models are each one :class:`StackedMLP`, so a forward
+pass of all agents is one ``baddbmm`` per layer instead of a Python loop over agents. Members with different
+input or output sizes are zero-padded to the largest; the padded weights see zero inputs or feed outputs that
+no loss reads, so their gradients are exactly zero and Adam leaves them at zero: every member computes exactly
+what its own unpadded MLP would.
+
+:class:`SegmentedSimplex` does the same for the action distributions: the softmax, Gumbel-Softmax sample,
+Gumbel-Softmax log density and categorical entropy of every sub-space of every member at once.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Iterator, Sequence
+
+import torch as th
+from torch import nn
+
+
+class StackedMLP(nn.Module):
+    """``G`` MLPs with the same hidden layers. Member ``g`` maps ``in_dims[g]`` inputs to ``out_dims[g]`` outputs.
+
+    :param in_dims: input size of each member
+    :param out_dims: output size of each member
+    :param net_arch: hidden layer widths (shared by all members)
+    :param activation_fn: activation after every hidden layer
+    """
+
+    def __init__(
+        self,
+        in_dims: Sequence[int],
+        out_dims: Sequence[int],
+        net_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        super().__init__()
+        if len(in_dims) != len(out_dims) or len(in_dims) == 0:
+            raise ValueError(f"in_dims and out_dims need one entry per member, got {in_dims} and {out_dims}")
+        self.in_dims, self.out_dims = tuple(int(d) for d in in_dims), tuple(int(d) for d in out_dims)
+        self.n_members = len(self.in_dims)
+        self.in_max, self.out_max = max(self.in_dims), max(self.out_dims)
+        sizes = [self.in_max, *[int(w) for w in net_arch], self.out_max]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for layer in range(len(sizes) - 1):
+            weight = th.zeros(self.n_members, sizes[layer], sizes[layer + 1])
+            bias = th.zeros(self.n_members, sizes[layer + 1])
+            for g in range(self.n_members):
+                fan_in = self.in_dims[g] if layer == 0 else sizes[layer]
+                fan_out = self.out_dims[g] if layer == len(sizes) - 2 else sizes[layer + 1]
+                linear = nn.Linear(fan_in, fan_out)  # torch's default initialization of each member
+                weight[g, :fan_in, :fan_out] = linear.weight.detach().T
+                bias[g, :fan_out] = linear.bias.detach()
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
+        self.activation = activation_fn()
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """All members at once: ``x`` ``(G, ..., in_max)`` (member g reads its first ``in_dims[g]`` inputs; the
+        padding must be zero) -> ``(G, ..., out_max)`` (member g's output in its first ``out_dims[g]`` entries)."""
+        lead = x.shape[1:-1]
+        h = x.reshape(self.n_members, -1, x.shape[-1])
+        last = len(self.weights) - 1
+        for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            h = th.baddbmm(bias.unsqueeze(1), h, weight)
+            if layer < last:
+                h = self.activation(h)
+        return h.reshape(self.n_members, *lead, self.out_max)
+
+    def pad_inputs(self, parts: Sequence[th.Tensor]) -> th.Tensor:
+        """Stack one input per member ``(..., in_dims[g])`` into ``(G, ..., in_max)`` with zero padding."""
+        if all(p.shape[-1] == self.in_max for p in parts):
+            return th.stack(list(parts))
+        return th.stack([nn.functional.pad(p, (0, self.in_max - p.shape[-1])) for p in parts])
+
+    def member(self, g: int) -> StackedMember:
+        return StackedMember(self, g)
+
+    def __getitem__(self, g: int) -> StackedMember:
+        if not -self.n_members <= g < self.n_members:
+            raise IndexError(f"member {g} of {self.n_members}")
+        return StackedMember(self, g % self.n_members)
+
+    def __len__(self) -> int:
+        return self.n_members
+
+    def __iter__(self) -> Iterator[StackedMember]:
+        return (StackedMember(self, g) for g in range(self.n_members))
+
+    def clip_grad_norm_(self, max_norm: float) -> th.Tensor:
+        """``clip_grad_norm_`` of every member separately (each agent is its own learner), vectorized.
+
+        :return: the members' gradient norms before clipping ``(G,)``
+        """
+        params = [p for p in self.parameters() if p.grad is not None]
+        if not params:
+            return th.zeros(self.n_members)
+        sq = sum(p.grad.reshape(self.n_members, -1).pow(2).sum(1) for p in params)
+        norms = sq.sqrt()
+        coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+        for p in params:
+            p.grad.mul_(coef.view(-1, *([1] * (p.dim() - 1))))
+        return norms
+
+
+class StackedMember:
+    """Member ``g`` of a :class:`StackedMLP`, used like its own MLP: ``member(x)`` for ``x`` ``(..., in_dims[g])``.
+
+    Its :meth:`parameters` are views of the stacked tensors (reading them, or changing them in place under
+    ``no_grad``, reads or changes the member).
+    """
+
+    def __init__(self, stack: StackedMLP, g: int) -> None:
+        self.stack, self.g = stack, g
+        self.in_features, self.out_features = stack.in_dims[g], stack.out_dims[g]
+
+    def __call__(self, x: th.Tensor) -> th.Tensor:
+        stack, g = self.stack, self.g
+        last = len(stack.weights) - 1
+        h = x
+        for layer, (weight, bias) in enumerate(zip(stack.weights, stack.biases)):
+            w, b = weight[g], bias[g]
+            if layer == 0:
+                w = w[: self.in_features]
+            if layer == last:
+                w, b = w[:, : self.out_features], b[: self.out_features]
+            h = h @ w + b
+            if layer < last:
+                h = stack.activation(h)
+        return h
+
+    def parameters(self) -> Iterator[th.Tensor]:
+        for weight, bias in zip(self.stack.weights, self.stack.biases):
+            yield weight[self.g]
+            yield bias[self.g]
+
+    def grads(self) -> Iterator[th.Tensor]:
+        """The member's slices of the stacked gradients (after a backward pass)."""
+        for weight, bias in zip(self.stack.weights, self.stack.biases):
+            yield weight.grad[self.g]
+            yield bias.grad[self.g]
+
+
+class SegmentedSimplex:
+    """The sub-spaces (simplices) of ``G`` members' action vectors, laid out as one padded ``(..., S, K)`` tensor.
+
+    Member ``g``'s action has sub-spaces ``splits[g]``; ``S`` is the number of sub-spaces of all members and ``K``
+    the largest. :meth:`gather` takes stacked logits ``(G, ..., D_max)`` into ``(..., S, K)`` (padding ``-inf``),
+    :meth:`scatter` takes ``(..., S, K)`` back to the members' concatenated vectors ``(..., sum D_g)``.
+
+    :param splits: per member, the sizes of its sub-spaces
+    :param width: ``D_max``, the padded width of a member's action in the stacked tensor
+    """
+
+    def __init__(self, splits: Sequence[Sequence[int]], width: int) -> None:
+        self.splits = tuple(tuple(int(k) for k in split) for split in splits)
+        self.n_members, self.width = len(self.splits), int(width)
+        self.k_max = max(k for split in self.splits for k in split)
+        pad = self.n_members * self.width  # index of the -inf column appended to the flattened logits
+        source, sizes, out_index, member_of = [], [], [], []
+        for g, split in enumerate(self.splits):
+            offset = 0
+            for k in split:
+                segment = len(sizes)
+                source.append([g * self.width + offset + r for r in range(k)] + [pad] * (self.k_max - k))
+                out_index += [segment * self.k_max + r for r in range(k)]
+                sizes.append(k)
+                member_of.append(g)
+                offset += k
+        self.n_segments = len(sizes)
+        self.source = th.tensor(source, dtype=th.long).reshape(-1)
+        self.out_index = th.tensor(out_index, dtype=th.long)
+        self.sizes = th.tensor(sizes, dtype=th.float32)
+        self.member_of = th.tensor(member_of, dtype=th.long)
+        self.valid = th.arange(self.k_max).unsqueeze(0) < self.sizes.unsqueeze(1)  # (S, K)
+        # per member, its entries in the concatenated vector (to put values back into a padded stack)
+        self.member_dims = tuple(sum(split) for split in self.splits)
+        self._on: dict[th.device, SegmentedSimplex] = {}
+
+    def to(self, device: th.device | str) -> SegmentedSimplex:
+        """This layout with its index tensors on ``device`` (cached)."""
+        device = th.device(device)
+        if device.type == "cpu":
+            return self
+        if device not in self._on:
+            moved = copy.copy(self)
+            for name in ("source", "out_index", "sizes", "member_of", "valid"):
+                setattr(moved, name, getattr(self, name).to(device))
+            moved._on = {}
+            self._on[device] = moved
+        return self._on[device]
+
+    def gather(self, stacked: th.Tensor) -> th.Tensor:
+        """``(G, ..., D_max)`` -> ``(..., S, K)`` with ``-inf`` in the padding."""
+        flat = stacked.movedim(0, -2).reshape(*stacked.shape[1:-1], self.n_members * self.width)
+        flat = th.cat([flat, flat.new_full((*flat.shape[:-1], 1), -math.inf)], dim=-1)
+        return flat.index_select(-1, self.source).reshape(*flat.shape[:-1], self.n_segments, self.k_max)
+
+    def gather_values(self, values: th.Tensor) -> th.Tensor:
+        """Concatenated member vectors ``(..., sum D_g)`` -> ``(..., S, K)`` (padding 1, a neutral value)."""
+        flat = th.cat([values, values.new_ones((*values.shape[:-1], 1))], dim=-1)
+        index = th.full((self.n_segments * self.k_max,), values.shape[-1], dtype=th.long, device=values.device)
+        index[self.out_index] = th.arange(values.shape[-1], device=values.device)
+        return flat.index_select(-1, index).reshape(*values.shape[:-1], self.n_segments, self.k_max)
+
+    def scatter(self, segments: th.Tensor) -> th.Tensor:
+        """``(..., S, K)`` -> the members' concatenated vectors ``(..., sum D_g)``."""
+        return segments.reshape(*segments.shape[:-2], -1).index_select(-1, self.out_index)
+
+    def softmax(self, logits: th.Tensor) -> th.Tensor:
+        """Softmax per sub-space of stacked logits ``(G, ..., D_max)`` -> concatenated actions."""
+        return self.scatter(th.softmax(self.gather(logits), dim=-1))
+
+    def gumbel_softmax(self, logits: th.Tensor, temperature: float) -> th.Tensor:
+        """A Gumbel-Softmax sample ``softmax((logits + g) / T)`` per sub-space -> concatenated actions."""
+        z = self.gather(logits)
+        u = th.rand(z.shape, device=z.device)
+        gumbel = -th.log(-th.log(u + 1e-20) + 1e-20)
+        return self.scatter(th.softmax((z + gumbel) / temperature, dim=-1))
+
+    def relaxed_log_prob(
+        self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
+    ) -> th.Tensor:
+        """Gumbel-Softmax log density of ``values`` (concatenated, ``(..., sum D_g)``) under stacked ``logits``,
+        per sub-space ``(..., S)`` (see :func:`sb3_marl.common.distributions.relaxed_log_prob`)."""
+        valid, k = self.valid, self.sizes
+        log_pi = th.log_softmax(self.gather(logits), dim=-1)
+        log_y = th.log(self.gather_values(values).clamp_min(eps))
+        log_t = math.log(temperature)
+        zero = th.zeros((), device=log_pi.device)
+        body = (th.where(valid, log_pi, zero) - (temperature + 1.0) * log_y).sum(-1)  # log y = 0 in the padding
+        const = th.lgamma(k) + (k - 1) * log_t
+        return const + body - k * th.logsumexp(log_pi - temperature * log_y, dim=-1)
+
+    def entropy(self, logits: th.Tensor) -> th.Tensor:
+        """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""
+        log_p = th.log_softmax(self.gather(logits), dim=-1)
+        # the padding (log p = -inf) is zeroed before the product: 0 * -inf would poison the gradient
+        log_p = th.where(self.valid, log_p, th.zeros((), device=log_p.device))
+        return -(log_p.exp() * log_p * self.valid).sum(-1)
+
+    def per_member(self, per_segment: th.Tensor) -> th.Tensor:
+        """Sum a per-segment quantity ``(..., S)`` over each member's sub-spaces -> ``(G, ...)``."""
+        out = per_segment.new_zeros((*per_segment.shape[:-1], self.n_members))
+        out = out.index_add(-1, self.member_of, per_segment)
+        return out.movedim(-1, 0)

@@ -1,0 +1,178 @@
+"""The batched (stacked) networks and distributions (issue 7) equal the one-agent-at-a-time computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+from sb3_marl import MADDPG
+from sb3_marl.common.distributions import (
+    categorical_entropy_split,
+    relaxed_log_prob_split,
+    softmax_split,
+)
+from sb3_marl.common.stacked import SegmentedSimplex, StackedMLP
+
+IN_DIMS, OUT_DIMS, ARCH = (3, 11, 7), (3, 5, 8), (16, 16)
+
+
+def _plain_mlp(stack: StackedMLP, g: int) -> nn.Sequential:
+    """Member g as an ordinary nn.Sequential MLP with the same weights."""
+    sizes = [stack.in_dims[g], *ARCH, stack.out_dims[g]]
+    layers: list[nn.Module] = []
+    for k in range(len(sizes) - 1):
+        linear = nn.Linear(sizes[k], sizes[k + 1])
+        with th.no_grad():
+            linear.weight.copy_(stack.weights[k][g, : sizes[k], : sizes[k + 1]].T)
+            linear.bias.copy_(stack.biases[k][g, : sizes[k + 1]])
+        layers += [linear, nn.ReLU()] if k < len(sizes) - 2 else [linear]
+    return nn.Sequential(*layers)
+
+
+def test_stacked_mlp_members_equal_plain_mlps():
+    th.manual_seed(0)
+    stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
+    inputs = [th.randn(4, 6, d) for d in IN_DIMS]
+    out = stack(stack.pad_inputs(inputs))
+    assert out.shape == (3, 4, 6, 8)
+    for g, x in enumerate(inputs):
+        expected = _plain_mlp(stack, g)(x)
+        th.testing.assert_close(out[g, ..., : OUT_DIMS[g]], expected, rtol=1e-5, atol=1e-6)
+        th.testing.assert_close(stack[g](x), expected, rtol=1e-5, atol=1e-6)
+        assert th.all(out[g, ..., OUT_DIMS[g] :] == 0)  # the padded outputs stay exactly zero
+    assert stack[1].in_features == 11 and stack[1].out_features == 5
+    with pytest.raises(IndexError):
+        stack[3]
+
+
+def test_padding_gets_no_gradient_and_adam_keeps_it_zero():
+    th.manual_seed(1)
+    stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
+    opt = th.optim.Adam(stack.parameters(), lr=0.1, foreach=True)
+    for _ in range(5):
+        inputs = [th.randn(32, d) for d in IN_DIMS]
+        out = stack(stack.pad_inputs(inputs))
+        loss = sum((out[g, :, : OUT_DIMS[g]] ** 2).sum() for g in range(3))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    first, last = stack.weights[0], stack.weights[-1]
+    for g in range(3):
+        assert th.all(first[g, IN_DIMS[g] :] == 0) and th.all(last[g, :, OUT_DIMS[g] :] == 0)
+        assert th.all(stack.biases[-1][g, OUT_DIMS[g] :] == 0)
+
+
+def test_clip_grad_norm_per_member_equals_torch_on_each_member():
+    th.manual_seed(2)
+    stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
+    plains = [_plain_mlp(stack, g) for g in range(3)]
+    inputs = [th.randn(8, d) * (10.0 if g == 1 else 0.01) for g, d in enumerate(IN_DIMS)]
+    out = stack(stack.pad_inputs(inputs))
+    sum(out[g, :, : OUT_DIMS[g]].sum() for g in range(3)).backward()
+    norms = stack.clip_grad_norm_(50.0)
+    for g, plain in enumerate(plains):
+        plain(inputs[g]).sum().backward()
+        expected_norm = th.nn.utils.clip_grad_norm_(plain.parameters(), 50.0)
+        assert norms[g].item() == pytest.approx(expected_norm.item(), rel=1e-5)
+        linears = [m for m in plain if isinstance(m, nn.Linear)]
+        for k, linear in enumerate(linears):
+            th.testing.assert_close(
+                stack.weights[k].grad[g, : linear.in_features, : linear.out_features], linear.weight.grad.T
+            )
+    assert norms[1] > 50.0 and norms[0] < 50.0  # one member clipped, one not
+
+
+SPLITS = ((3,), (5, 3), (2, 2, 4))
+
+
+def _stacked_logits(seed: int = 0) -> th.Tensor:
+    th.manual_seed(seed)
+    return th.randn(3, 4, 7, 8) * 3
+
+
+def test_segmented_softmax_log_prob_and_entropy_equal_the_per_agent_functions():
+    layout = SegmentedSimplex(SPLITS, width=8)
+    logits = _stacked_logits()
+    dims = [sum(s) for s in SPLITS]
+    actions = layout.softmax(logits)
+    assert actions.shape == (4, 7, sum(dims))
+    values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01  # any positive points
+    offsets = np.cumsum([0, *dims])
+    log_prob = layout.per_member(layout.relaxed_log_prob(logits, values, temperature=1.0))
+    entropy = layout.per_member(layout.entropy(logits))
+    for g, split in enumerate(SPLITS):
+        member_logits = logits[g, ..., : dims[g]]
+        part = values[..., offsets[g] : offsets[g + 1]]
+        th.testing.assert_close(actions[..., offsets[g] : offsets[g + 1]], softmax_split(member_logits, split))
+        th.testing.assert_close(log_prob[g], relaxed_log_prob_split(member_logits, part, split), rtol=1e-5, atol=1e-4)
+        th.testing.assert_close(entropy[g], categorical_entropy_split(member_logits, split))
+
+
+def test_segmented_gumbel_softmax_is_softmax_of_perturbed_logits():
+    layout = SegmentedSimplex(SPLITS, width=8)
+    logits = _stacked_logits(1)
+    th.manual_seed(5)
+    sample = layout.gumbel_softmax(logits, temperature=0.7)
+    th.manual_seed(5)
+    z = layout.gather(logits)
+    u = th.rand(z.shape)
+    expected = layout.scatter(th.softmax((z - th.log(-th.log(u + 1e-20) + 1e-20)) / 0.7, -1))
+    th.testing.assert_close(sample, expected)
+    sums = [sample[..., a:b].sum(-1) for a, b in [(0, 3), (3, 8), (8, 11), (11, 13), (13, 15), (15, 19)]]
+    for s in sums:
+        th.testing.assert_close(s, th.ones_like(s))
+
+
+def test_entropy_gradient_is_finite_with_padding():
+    layout = SegmentedSimplex(SPLITS, width=8)
+    logits = _stacked_logits(2).requires_grad_(True)
+    values = th.softmax(th.randn(4, 7, 19), -1)
+    (layout.entropy(logits).sum() + layout.relaxed_log_prob(logits, values).sum()).backward()
+    assert th.isfinite(logits.grad).all()
+
+
+# -- the algorithm's batched paths against one agent at a time ------------------------------------------------
+def _model(task: str, **kwargs) -> MADDPG:
+    kwargs = {"batch_size": 32, "learning_starts": 0, "seed": 0, "use_agent_models": True, **kwargs}
+    return MADDPG("MlpPolicy", task, **kwargs).learn(200)
+
+
+@pytest.mark.parametrize("task", ["speaker_listener", "spread"])
+def test_agent_model_losses_equal_the_per_pair_loss(task):
+    model = _model(task, model_entropy_coef=0.1)
+    batch = model._sample_model_batch()
+    losses, logits = model._agent_model_losses(batch)
+    for k, (i, j) in enumerate(model.policy.model_pairs):
+        loss, member_logits = model._agent_model_loss(i, j, batch.obs[i], batch.actions[i])
+        assert losses[k].item() == pytest.approx(loss.item(), rel=1e-5, abs=1e-5)
+        th.testing.assert_close(logits[k, :, : member_logits.shape[-1]], member_logits, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("use_agent_models", [False, True])
+def test_target_actions_equal_the_per_agent_loop(use_agent_models):
+    model = _model("spread", use_agent_models=use_agent_models, other_obs_sigma=0.5)
+    batch = model._sample_batch(16)
+    policy = model.policy
+    batched = model._target_actions(batch.next_obs)
+    for i in range(3):
+        parts = []
+        for j in range(3):
+            net = policy.agent_model(i, j) if (use_agent_models and j != i) else policy.actors_target[j]
+            parts.append(policy.to_action(j, net(batch.next_obs[i][:, policy.obs_slices[j]])))
+        th.testing.assert_close(batched[i], th.cat(parts, -1), rtol=1e-5, atol=1e-6)
+
+
+def test_actor_loss_equals_the_per_agent_loop():
+    model = _model("speaker_listener", other_act_tau=2.0, use_agent_models=False)
+    batch = model._sample_batch(16)
+    policy = model.policy
+    _, losses = model.actor_loss(batch)
+    for i in range(2):
+        logits = policy.actors[i](batch.obs[i][:, policy.obs_slices[i]])
+        actions = batch.actions[i].clone()
+        actions[:, policy.act_slices[i]] = policy.to_action(i, logits)
+        q = policy.critics[i](policy.critic_input(i, batch.obs[i], actions))
+        expected = -q.mean() + model.actor_logit_reg * (logits**2).mean()
+        assert losses[i].item() == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
