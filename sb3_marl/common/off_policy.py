@@ -459,12 +459,20 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         """
         policy = self.policy
         n = self.agent_spec.n_agents
-        # target actor j on view i's o_j for every (j, i): (n_j, n_i, ..., act_max)
-        views = next_obs_views.unsqueeze(0).expand(n, *next_obs_views.shape)
-        logits = policy.actors_target(policy.own_obs(views))
         if self.use_agent_models and policy.agent_models is not None:
-            logits = logits.clone()
-            logits[policy._model_agent, policy._model_view] = policy.agent_models(policy.model_obs(next_obs_views))
+            # own target actor on its own observation, the models for the others: (n_j, n_i, ..., act_max)
+            own = policy.actors_target(policy.own_obs(next_obs_views))
+            models = policy.agent_models(policy.model_obs(next_obs_views))
+            logits = own.new_empty((n, *own.shape))
+            logits[policy._own_index, policy._own_index] = own
+            logits[policy._model_agent, policy._model_view] = models
+        elif self.observation_model.obs_noise:
+            # target actor j on view i's o_j for every (j, i)
+            logits = policy.actors_target(policy.all_views_obs(next_obs_views))
+        else:
+            # every view holds the exact observations: each target actor once, its action the same in all views
+            own = policy.actors_target(policy.own_obs(next_obs_views))
+            return policy.joint_actions(own).unsqueeze(0).expand(n, *next_obs_views.shape[1:-1], -1)
         return policy.joint_actions(logits)
 
     def _update(self, batch_size: int) -> dict[str, float]:

@@ -174,6 +174,7 @@ class MultiAgentPolicy(BasePolicy):
         obs_max, act_max = max(spec.obs_dims), max(spec.action_dims)
         self.all_simplex = all(kind != BOX for kind in spec.action_kinds)
         self.action_layout = SegmentedSimplex(spec.action_splits, act_max)
+        self.register_buffer("_own_index", th.arange(n))
         self.register_buffer("_own_obs_index", _slice_index(self.obs_slices, obs_max, spec.joint_obs_dim))
         self.register_buffer("_own_act_mask", _slice_mask(self.act_slices, spec.joint_action_dim))
         self.register_buffer("_logit_valid", _valid_mask(spec.action_dims, act_max))
@@ -256,6 +257,14 @@ class MultiAgentPolicy(BasePolicy):
         the actors' stacked input."""
         return _gather_last(obs_views, self._own_obs_index)
 
+    def all_views_obs(self, obs_views: th.Tensor) -> th.Tensor:
+        """Agent j's observation in every agent i's view: ``(n_i, ..., joint_obs)`` -> ``(n_j, n_i, ..., obs_max)``
+        (the stacked input of the target actors for every view)."""
+        padded = th.cat([obs_views, obs_views.new_zeros((*obs_views.shape[:-1], 1))], dim=-1)
+        n, width = self._own_obs_index.shape
+        picked = padded.index_select(-1, self._own_obs_index.reshape(-1))  # (n_i, ..., n_j * obs_max)
+        return picked.reshape(*obs_views.shape[:-1], n, width).movedim(-2, 0)
+
     def model_obs(self, obs_views: th.Tensor) -> th.Tensor:
         """For every agent model (i, j): agent j's observation in agent i's view -> ``(pairs, ..., obs_max)``."""
         return _gather_last(obs_views.index_select(0, self._model_view), self._model_obs_index)
@@ -314,6 +323,12 @@ class MultiAgentPolicy(BasePolicy):
 
     def explore(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """Exploration actions for a batch of numpy observations (the collect loop's fast path)."""
+        spec = self.agent_spec
+        # the actors' stacked, zero-padded input built in numpy: one tensor conversion per call
+        first = np.asarray(observation[spec.names[0]])
+        stacked = np.zeros((spec.n_agents, *first.shape[:-1], self.actors.in_max), dtype=np.float32)
+        for i, name in enumerate(spec.names):
+            stacked[i, ..., : spec.obs_dims[i]] = observation[name]
         with th.no_grad():
-            obs = {name: th.as_tensor(observation[name], device=self.device) for name in self.agent_spec.names}
-            return self._predict(obs, deterministic=False).cpu().numpy()
+            logits = self.actors(th.from_numpy(stacked).to(self.device))
+            return self.joint_actions(logits, explore=True).cpu().numpy()

@@ -20,6 +20,23 @@ import torch as th
 from torch import nn
 
 
+def _softmax(z: th.Tensor) -> th.Tensor:
+    """Softmax over a short last axis: torch's kernel is ~4x slower than these elementwise ops there (a few
+    entries per sub-space); ``-inf`` entries (padding) get 0."""
+    e = (z - z.amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
+def _log_softmax(z: th.Tensor) -> th.Tensor:
+    z = z - z.amax(-1, keepdim=True)
+    return z - z.exp().sum(-1, keepdim=True).log()
+
+
+def _logsumexp(z: th.Tensor) -> th.Tensor:
+    m = z.amax(-1, keepdim=True)
+    return ((z - m).exp().sum(-1, keepdim=True).log() + m).squeeze(-1)
+
+
 class StackedMLP(nn.Module):
     """``G`` MLPs with the same hidden layers. Member ``g`` maps ``in_dims[g]`` inputs to ``out_dims[g]`` outputs.
 
@@ -178,6 +195,9 @@ class SegmentedSimplex:
         self.valid = th.arange(self.k_max).unsqueeze(0) < self.sizes.unsqueeze(1)  # (S, K)
         # per member, its entries in the concatenated vector (to put values back into a padded stack)
         self.member_dims = tuple(sum(split) for split in self.splits)
+        # Every sub-space the same size and every member's action the full width (spread, reference): the
+        # layout is a reshape, with no padding.
+        self.uniform = len(set(sizes)) == 1 and all(d == self.width for d in self.member_dims)
         self._on: dict[th.device, SegmentedSimplex] = {}
 
     def to(self, device: th.device | str) -> SegmentedSimplex:
@@ -195,12 +215,16 @@ class SegmentedSimplex:
 
     def gather(self, stacked: th.Tensor) -> th.Tensor:
         """``(G, ..., D_max)`` -> ``(..., S, K)`` with ``-inf`` in the padding."""
+        if self.uniform:
+            return stacked.movedim(0, -2).reshape(*stacked.shape[1:-1], self.n_segments, self.k_max)
         flat = stacked.movedim(0, -2).reshape(*stacked.shape[1:-1], self.n_members * self.width)
         flat = th.cat([flat, flat.new_full((*flat.shape[:-1], 1), -math.inf)], dim=-1)
         return flat.index_select(-1, self.source).reshape(*flat.shape[:-1], self.n_segments, self.k_max)
 
     def gather_values(self, values: th.Tensor) -> th.Tensor:
         """Concatenated member vectors ``(..., sum D_g)`` -> ``(..., S, K)`` (padding 1, a neutral value)."""
+        if self.uniform:
+            return values.reshape(*values.shape[:-1], self.n_segments, self.k_max)
         flat = th.cat([values, values.new_ones((*values.shape[:-1], 1))], dim=-1)
         index = th.full((self.n_segments * self.k_max,), values.shape[-1], dtype=th.long, device=values.device)
         index[self.out_index] = th.arange(values.shape[-1], device=values.device)
@@ -208,18 +232,20 @@ class SegmentedSimplex:
 
     def scatter(self, segments: th.Tensor) -> th.Tensor:
         """``(..., S, K)`` -> the members' concatenated vectors ``(..., sum D_g)``."""
+        if self.uniform:
+            return segments.reshape(*segments.shape[:-2], -1)
         return segments.reshape(*segments.shape[:-2], -1).index_select(-1, self.out_index)
 
     def softmax(self, logits: th.Tensor) -> th.Tensor:
         """Softmax per sub-space of stacked logits ``(G, ..., D_max)`` -> concatenated actions."""
-        return self.scatter(th.softmax(self.gather(logits), dim=-1))
+        return self.scatter(_softmax(self.gather(logits)))
 
     def gumbel_softmax(self, logits: th.Tensor, temperature: float) -> th.Tensor:
         """A Gumbel-Softmax sample ``softmax((logits + g) / T)`` per sub-space -> concatenated actions."""
         z = self.gather(logits)
         u = th.rand(z.shape, device=z.device)
         gumbel = -th.log(-th.log(u + 1e-20) + 1e-20)
-        return self.scatter(th.softmax((z + gumbel) / temperature, dim=-1))
+        return self.scatter(_softmax((z + gumbel) / temperature))
 
     def relaxed_log_prob(
         self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
@@ -227,17 +253,17 @@ class SegmentedSimplex:
         """Gumbel-Softmax log density of ``values`` (concatenated, ``(..., sum D_g)``) under stacked ``logits``,
         per sub-space ``(..., S)`` (see :func:`sb3_marl.common.distributions.relaxed_log_prob`)."""
         valid, k = self.valid, self.sizes
-        log_pi = th.log_softmax(self.gather(logits), dim=-1)
+        log_pi = _log_softmax(self.gather(logits))
         log_y = th.log(self.gather_values(values).clamp_min(eps))
         log_t = math.log(temperature)
         zero = th.zeros((), device=log_pi.device)
         body = (th.where(valid, log_pi, zero) - (temperature + 1.0) * log_y).sum(-1)  # log y = 0 in the padding
         const = th.lgamma(k) + (k - 1) * log_t
-        return const + body - k * th.logsumexp(log_pi - temperature * log_y, dim=-1)
+        return const + body - k * _logsumexp(log_pi - temperature * log_y)
 
     def entropy(self, logits: th.Tensor) -> th.Tensor:
         """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""
-        log_p = th.log_softmax(self.gather(logits), dim=-1)
+        log_p = _log_softmax(self.gather(logits))
         # the padding (log p = -inf) is zeroed before the product: 0 * -inf would poison the gradient
         log_p = th.where(self.valid, log_p, th.zeros((), device=log_p.device))
         return -(log_p.exp() * log_p * self.valid).sum(-1)

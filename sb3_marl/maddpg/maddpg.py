@@ -127,13 +127,17 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
 
     def _actor_step(self, batch: MultiAgentSamples) -> dict[str, Any]:
         policy = self.policy
-        total, losses = self.actor_loss(batch)
-        policy.actor_optimizer.zero_grad()
-        policy.critic_optimizer.zero_grad()
-        total.backward()
+        # The actor loss differentiates through the critics but must not leave gradients in them; freezing
+        # their parameters also skips computing those gradients (a third of the backward pass).
+        policy.critics.requires_grad_(False)
+        try:
+            total, losses = self.actor_loss(batch)
+            policy.actor_optimizer.zero_grad()
+            total.backward()
+        finally:
+            policy.critics.requires_grad_(True)
         self._clip(policy.actors)
         policy.actor_optimizer.step()
-        policy.critic_optimizer.zero_grad()  # the actor loss must not leave gradients in the critics
         return {"actor_loss": losses}
 
     def _update(self, batch_size: int) -> dict[str, float]:

@@ -1,0 +1,389 @@
+"""Speed of the batched paths against the reference paths, in one run so that the ratios hold (issue 7).
+
+    python benchmarks/throughput.py all [--threads 1] [--steps 1500000]
+    python benchmarks/throughput.py env | run | updates | rec-floor
+
+1. ``env``: env steps/s of one mpe2 env (our adapter around mpe2, ``make_vec_env(backend="mpe2")``) and of the
+   batched simulator at 1, 16, 256 and 1024 copies, per thesis task, under random soft actions.
+2. ``run``: wall time of a whole training run with the thesis settings (``zoo_configs/<algo>.yml``) on spread,
+   evaluation included (50 deterministic episodes every 1000 env steps, as one batch), split into env,
+   inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it).
+3. ``updates``: ms per update round of all agents, naive (the per-agent networks of commit ``--naive-ref``,
+   run from a git worktree) vs batched (this tree), with the thesis settings and agent models.
+4. ``rec-floor``: the Rec-MADDPG floor, the recurrent-critic passes the method needs alone (the critic's pass
+   with backprop-through-time, the target critic's pass, the updated critic's pass for the actor loss), against
+   a whole update round.
+
+Results go to benchmarks/results/throughput.json (each section replaced when it is rerun).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results")
+RESULT_FILE = os.path.join(RESULTS, "throughput.json")
+TASKS = ("speaker_listener", "reference", "spread")
+COPIES = (1, 16, 256, 1024)
+#: the last commit with one network per agent (ModuleLists), the "naive" update
+NAIVE_REF = "2f48c93"
+
+
+def machine() -> dict[str, Any]:
+    import torch as th
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return {
+        "cpu": cpu or platform.processor(),
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": th.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def save_section(name: str, data: Any) -> None:
+    os.makedirs(RESULTS, exist_ok=True)
+    results = {}
+    if os.path.exists(RESULT_FILE):
+        with open(RESULT_FILE) as f:
+            results = json.load(f)
+    results[name] = data
+    results["machine"] = machine()
+    tmp = RESULT_FILE + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(results, f, indent=1)
+    os.replace(tmp, RESULT_FILE)
+
+
+# -- 1. env steps/s -------------------------------------------------------------------------------------------
+def env_rate(task: str, backend: str, n: int, seconds: float) -> float:
+    from sb3_marl.envs import make_vec_env
+
+    env = make_vec_env(task, n_envs=n, seed=0, backend=backend)
+    env.reset()
+    spec = env.get_attr("agent_spec", indices=[0])[0]
+    rng = np.random.default_rng(0)
+    pool = [
+        np.concatenate(
+            [rng.dirichlet(np.ones(k), size=n) for split in spec.action_splits for k in split], axis=1
+        ).astype(np.float32)
+        for _ in range(64)
+    ]
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(pool[steps % 64])
+        steps += 1
+    rate = steps * n / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def bench_env(args: argparse.Namespace) -> dict[str, Any]:
+    rows = []
+    print("| task | mpe2, 1 env | " + " | ".join(f"batched, {n}" for n in COPIES) + " | batched 256 / mpe2 |")
+    print("|---|---:|" + "---:|" * len(COPIES) + "---:|")
+    for task in TASKS:
+        row = {"task": task, "mpe2_1": env_rate(task, "mpe2", 1, args.seconds)}
+        for n in COPIES:
+            row[f"batched_{n}"] = env_rate(task, "batched", n, args.seconds)
+        row["speedup_256"] = row["batched_256"] / row["mpe2_1"]
+        rows.append(row)
+        cells = " | ".join(f"{row[f'batched_{n}']:,.0f}" for n in COPIES)
+        print(f"| {task} | {row['mpe2_1']:,.0f} | {cells} | {row['speedup_256']:.0f}x |", flush=True)
+    return {"unit": "env steps/s (random soft actions)", "seconds_each": args.seconds, "rows": rows}
+
+
+# -- 2. a whole run, split ---------------------------------------------------------------------------------------
+class Timer:
+    """Accumulates the time spent in the wrapped callables."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._active: list[str] = []
+
+    def wrap(self, name: str, fn: Any) -> Any:
+        def timed(*a: Any, **k: Any) -> Any:
+            outer = self._active[-1] if self._active else None
+            start = time.perf_counter()
+            self._active.append(name)
+            try:
+                return fn(*a, **k)
+            finally:
+                self._active.pop()
+                spent = time.perf_counter() - start
+                self.seconds[name] = self.seconds.get(name, 0.0) + spent
+                if outer is not None:  # report exclusive times: the outer part does not count this
+                    self.seconds[outer] = self.seconds.get(outer, 0.0) - spent
+
+        return timed
+
+
+def one_run(algo: str, task: str, steps: int, n_envs: int | None, agent_models: bool | None, threads: int) -> dict:
+    """A run with the zoo's thesis settings, timed by parts (called in a fresh process by :func:`bench_run`)."""
+    import torch as th
+
+    from sb3_marl import MADDPG, RecMADDPG
+    from sb3_marl.common.callbacks import EnvStepEvalCallback
+    from sb3_marl.envs import make_vec_env
+    from sb3_marl.zoo.config import default_config_file, task_hyperparams
+
+    th.set_num_threads(threads)
+    hp = task_hyperparams(default_config_file(algo), task)
+    hp.pop("n_timesteps", None)
+    policy = hp.pop("policy")
+    n_envs = int(hp.pop("n_envs", 1)) if n_envs is None else n_envs
+    hp.pop("n_envs", None)
+    if agent_models is not None:
+        hp["use_agent_models"] = agent_models
+    cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
+    env = make_vec_env(task, n_envs=n_envs, seed=0)
+    eval_env = make_vec_env(task, n_envs=50)
+    model = cls(policy, env, seed=0, device="cpu", **hp)
+    timer = Timer()
+    env.step_wait = timer.wrap("env", env.step_wait)
+    model.policy.explore = timer.wrap("inference", model.policy.explore)
+    model.replay_buffer.add = timer.wrap("storage", model.replay_buffer.add)
+    model.train = timer.wrap("updates", model.train)
+    callback = EnvStepEvalCallback(eval_env, eval_freq=1000, seed=10_000)
+    callback.evaluate = timer.wrap("evaluation", callback.evaluate)
+    start = time.perf_counter()
+    model.learn(steps, callback=callback)
+    wall = time.perf_counter() - start
+    split = {k: round(v, 2) for k, v in timer.seconds.items()}
+    split["other"] = round(wall - sum(timer.seconds.values()), 2)
+    return {
+        "algo": algo,
+        "task": task,
+        "steps": steps,
+        "n_envs": n_envs,
+        "agent_models": bool(hp.get("use_agent_models")),
+        "threads": threads,
+        "wall_s": round(wall, 2),
+        "split_s": split,
+        "update_rounds": int(model._n_updates),
+        "final_success": float(callback.last_success_rate) if hasattr(callback, "last_success_rate") else None,
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
+
+
+def bench_run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    rows = []
+    print(
+        "| algo | agent models | n_envs | threads | steps | wall (s) | env | inference | storage | updates | "
+        "evaluation | other | peak RSS (MB) |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for algo, models in [(a, m) for a in args.algos.split(",") for m in args.agent_models.split(",")]:
+        cmd = [
+            sys.executable,
+            os.path.abspath(__file__),
+            "_run",
+            "--algo",
+            algo,
+            "--task",
+            "spread",
+            "--steps",
+            str(args.steps),
+            "--threads",
+            str(args.threads),
+            "--models",
+            models,
+        ]
+        if args.n_envs:
+            cmd += ["--n-envs", str(args.n_envs)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if out.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        s = row["split_s"]
+        print(
+            f"| {algo} | {'on' if row['agent_models'] else 'off'} | {row['n_envs']} | {row['threads']} | "
+            f"{row['steps']:,} | {row['wall_s']:.0f} | {s.get('env', 0):.0f} | {s.get('inference', 0):.0f} | "
+            f"{s.get('storage', 0):.0f} | {s.get('updates', 0):.0f} | {s.get('evaluation', 0):.0f} | "
+            f"{s['other']:.0f} | {row['peak_rss_mb']:.0f} |",
+            flush=True,
+        )
+    return rows
+
+
+# -- 3. update cost, naive vs batched ------------------------------------------------------------------------------
+UPDATE_SNIPPET = r"""
+import json, sys, time
+import torch as th
+th.set_num_threads(int(sys.argv[1]))
+from sb3_marl import MADDPG, RecMADDPG
+rows = []
+for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
+    for task in sys.argv[2].split(","):
+        model = cls(policy, task, seed=0, use_agent_models=True, device="cpu")
+        model.learn(model.learning_starts)
+        model.train(1, model.batch_size)
+        repeats = int(sys.argv[3])
+        start = time.perf_counter()
+        for _ in range(repeats):
+            model.train(1, model.batch_size)
+        total = (time.perf_counter() - start) / repeats * 1000
+        start = time.perf_counter()
+        for _ in range(repeats):
+            model._train_agent_models()
+        models = (time.perf_counter() - start) / repeats * 1000
+        rows.append({"algo": cls.__name__, "task": task, "round_ms": total, "agent_models_ms": models})
+print(json.dumps(rows))
+"""
+
+
+def update_costs(tree: str, threads: int, tasks: str, repeats: int) -> list[dict[str, Any]]:
+    env = dict(os.environ, PYTHONPATH=tree)
+    out = subprocess.run(
+        [sys.executable, "-c", UPDATE_SNIPPET, str(threads), tasks, str(repeats)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tree,
+        check=False,
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"update cost in {tree} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_updates(args: argparse.Namespace) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        naive_tree = os.path.join(tmp, "naive")
+        subprocess.run(
+            ["git", "-C", ROOT, "worktree", "add", "--detach", naive_tree, args.naive_ref],
+            check=True,
+            capture_output=True,
+        )
+        try:
+            naive = update_costs(naive_tree, args.threads, ",".join(TASKS), args.repeats)
+        finally:
+            subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", naive_tree], check=False)
+    batched = update_costs(ROOT, args.threads, ",".join(TASKS), args.repeats)
+    rows = []
+    print(
+        "| algo | task | naive round (ms) | batched round (ms) | speedup | naive agent models (ms) | "
+        "batched agent models (ms) |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for a, b in zip(naive, batched):
+        row = {
+            "algo": a["algo"],
+            "task": a["task"],
+            "naive_ms": a["round_ms"],
+            "batched_ms": b["round_ms"],
+            "naive_models_ms": a["agent_models_ms"],
+            "batched_models_ms": b["agent_models_ms"],
+        }
+        rows.append(row)
+        print(
+            f"| {row['algo']} | {row['task']} | {row['naive_ms']:.1f} | {row['batched_ms']:.1f} | "
+            f"{row['naive_ms'] / row['batched_ms']:.1f}x | {row['naive_models_ms']:.1f} | "
+            f"{row['batched_models_ms']:.1f} |",
+            flush=True,
+        )
+    return {
+        "naive_ref": args.naive_ref,
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "note": "one round = agent models (20 steps x 64) + critic and actor steps of all agents + targets",
+        "rows": rows,
+    }
+
+
+# -- 4. the Rec-MADDPG floor -------------------------------------------------------------------------------------
+def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
+    import torch as th
+
+    from sb3_marl import RecMADDPG
+
+    th.set_num_threads(args.threads)
+    rows = []
+    print("| task | floor: LSTM passes (ms) | whole round (ms) | round / floor |")
+    print("|---|---:|---:|---:|")
+    for task in TASKS:
+        model = RecMADDPG("MlpLstm", task, seed=0, device="cpu")
+        model.learn(model.learning_starts)
+        batch = model._sample_batch(model.batch_size)
+        policy = model.policy
+        inputs = policy.critic_inputs_all(batch.obs, batch.actions)
+
+        def floor(policy=policy, inputs=inputs) -> None:
+            # exactly the recurrent passes of a round: the critic along the episodes with BPTT, the target
+            # critic's states, the updated critic's states for the actor loss
+            for critic, target, x in zip(policy.critics, policy.critics_target, inputs):
+                q, _ = critic.sequence(x)
+                q.sum().backward()
+                target.states(x)
+                critic.states(x)
+
+        def whole(model=model) -> None:
+            model.train(1, model.batch_size)
+
+        for fn in (floor, whole):
+            fn()
+        timings = {}
+        for name, fn in (("floor", floor), ("round", whole)):
+            start = time.perf_counter()
+            for _ in range(args.repeats):
+                fn()
+            timings[name] = (time.perf_counter() - start) / args.repeats * 1000
+        row = {"task": task, "floor_ms": timings["floor"], "round_ms": timings["round"]}
+        row["ratio"] = row["round_ms"] / row["floor_ms"]
+        rows.append(row)
+        print(f"| {task} | {row['floor_ms']:.1f} | {row['round_ms']:.1f} | {row['ratio']:.2f} |", flush=True)
+    return {"threads": args.threads, "repeats": args.repeats, "batch_episodes": 256, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=["all", "env", "run", "updates", "rec-floor", "_run"])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--seconds", type=float, default=1.5, help="seconds per env measurement")
+    parser.add_argument("--steps", type=int, default=1_500_000, help="env steps of each timed run")
+    parser.add_argument("--n-envs", type=int, default=None, help="env copies of the timed runs (default: YAML's)")
+    parser.add_argument("--algos", default="maddpg", help="algorithms of the timed runs")
+    parser.add_argument("--agent-models", default="off,on", help="agent models in the timed runs (off, on)")
+    parser.add_argument("--repeats", type=int, default=10, help="update rounds per timing")
+    parser.add_argument("--naive-ref", default=NAIVE_REF, help="git commit of the naive (per-agent) networks")
+    # internal: one timed run in this process
+    parser.add_argument("--algo", default="maddpg")
+    parser.add_argument("--task", default="spread")
+    parser.add_argument("--models", default="on")
+    args = parser.parse_args(argv)
+    if args.what == "_run":
+        row = one_run(args.algo, args.task, args.steps, args.n_envs, args.models == "on", args.threads)
+        print(json.dumps(row))
+        return 0
+    print(f"machine: {machine()}")
+    sections = {"env": bench_env, "run": bench_run, "updates": bench_updates, "rec-floor": bench_rec_floor}
+    for name, fn in sections.items():
+        if args.what in ("all", name):
+            print(f"\n## {name}")
+            save_section(name, fn(args))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
