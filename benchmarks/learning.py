@@ -4,7 +4,7 @@
 
 Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
-``benchmarks/results/learning_<algo>_<task>_s<seed>.json``. Rerunning the command resumes unfinished seeds from
+``benchmarks/results/learning_<algo>_<task><tag>_s<seed>.json``. Rerunning the command resumes unfinished seeds from
 their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run as one
 batch of envs every ``--eval-freq`` env steps.
 """
@@ -55,7 +55,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         algo_cls["rec_maddpg"] = RecMADDPG
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
-    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}_s{seed}")
+    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{args['tag']}_s{seed}")
     result_path, ckpt_path, buffer_path = f"{stem}.json", f"{stem}_ckpt.zip", f"{stem}_buffer.pkl"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
     if os.path.exists(result_path):
@@ -63,7 +63,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
             result = json.load(f)
         if result.get("finished"):
             return result
-    env = make_vec_env(task, n_envs=args["n_envs"], seed=seed)
+    env = make_vec_env(task, n_envs=args["n_envs"], seed=seed, backend=args.get("backend", "auto"))
     kwargs = dict(seed=seed, use_agent_models=args["agent_models"], device="cpu")
     if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
         model = cls.load(ckpt_path, env=env, device="cpu")
@@ -124,13 +124,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default="speaker_listener")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--timesteps", type=int, default=1_500_000)
-    parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--n-envs", type=int, default=32)
     parser.add_argument("--eval-freq", type=int, default=25_000)
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--checkpoint-freq", type=int, default=250_000)
     parser.add_argument("--no-agent-models", action="store_true", help="Lowe's MADDPG (the thesis used models)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--tag", default="", help="suffix of the result files (e.g. _nenvs16 for a variant)")
+    parser.add_argument("--backend", default="auto", choices=["auto", "batched", "mpe2"], help="env simulation")
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -149,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint_freq=args.checkpoint_freq,
             agent_models=not args.no_agent_models,
             threads=args.threads,
+            tag=args.tag,
+            backend=args.backend,
         )
         for s in seeds
     ]
@@ -179,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
     atomic_write_json(
-        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}_summary.json"),
+        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}{args.tag}_summary.json"),
         {"machine": machine(), "args": vars(args), "runs": rows},
     )
     return 0

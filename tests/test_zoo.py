@@ -24,8 +24,16 @@ from sb3_marl.zoo.config import (
     validate_hyperparams,
 )
 
-FAST = ["-params", "learning_starts:300", "batch_size:8", "buffer_size:400", "model_gradient_steps:2"]
-FAST_MADDPG = ["-params", "learning_starts:300", "batch_size:32", "buffer_size:5000", "model_gradient_steps:2"]
+FAST = ["--n-envs", "8", "-params", "learning_starts:300", "batch_size:8", "buffer_size:400", "model_gradient_steps:2"]
+FAST_MADDPG = [
+    "--n-envs",
+    "8",
+    "-params",
+    "learning_starts:300",
+    "batch_size:32",
+    "buffer_size:5000",
+    "model_gradient_steps:2",
+]
 
 
 def zoo(tmp_path, *args: str) -> int:
@@ -206,7 +214,24 @@ def test_ctrl_c_writes_a_checkpoint_and_the_run_continues(tmp_path):
 def test_trained_agent_continues_and_must_fit(tmp_path, capsys):
     assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", "-n", "500", "--eval-freq", "0", *FAST_MADDPG) == 0
     model_zip = str(tmp_path / "logs" / "maddpg" / "spread_1" / "spread.zip")
-    assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", "-n", "300", "--eval-freq", "0", "-i", model_zip) == 0
+    assert (
+        zoo(
+            tmp_path,
+            "--task",
+            "spread",
+            "--algo",
+            "maddpg",
+            "-n",
+            "300",
+            "--eval-freq",
+            "0",
+            "-i",
+            model_zip,
+            "--n-envs",
+            "8",
+        )
+        == 0
+    )
     continued = MADDPG.load(tmp_path / "logs" / "maddpg" / "spread_2" / "spread.zip")
     assert continued.num_timesteps == 504 + 304  # n_envs=8: 300 steps are 38 vector steps
     capsys.readouterr()

@@ -4,7 +4,7 @@
 speaker_listener: &thesis
   n_timesteps: 1500000
   policy: MlpPolicy
-  n_envs: 8
+  n_envs: 32  # batched simulator: 32 copies cost about what 8 did; learning does not depend on it (README)
   learning_rate: 0.001
   critic_learning_rate: 0.01
   gamma: 0.95
