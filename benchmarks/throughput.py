@@ -317,6 +317,7 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     import torch as th
 
     from sb3_marl import RecMADDPG
+    from sb3_marl.rec_maddpg.policies import StackedRecurrentCritics
 
     th.set_num_threads(args.threads)
     rows = []
@@ -330,13 +331,12 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
         inputs = policy.critic_inputs_all(batch.obs, batch.actions)
 
         def floor(policy=policy, inputs=inputs) -> None:
-            # exactly the recurrent passes of a round: the critic along the episodes with BPTT, the target
-            # critic's states, the updated critic's states for the actor loss
-            for critic, target, x in zip(policy.critics, policy.critics_target, inputs):
-                q, _ = critic.sequence(x)
-                q.sum().backward()
-                target.states(x)
-                critic.states(x)
+            # exactly the recurrent passes of a round, as the algorithm runs them: each critic along the episodes
+            # with BPTT (nn.LSTM), the target critics' states, the updated critics' states for the actor loss
+            q = th.stack([critic.sequence(x)[0] for critic, x in zip(policy.critics, inputs)])
+            q.sum().backward()
+            StackedRecurrentCritics(policy.critics_target).states(inputs)
+            StackedRecurrentCritics(policy.critics).states(inputs)
 
         def whole(model=model) -> None:
             model.train(1, model.batch_size)

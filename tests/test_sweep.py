@@ -60,6 +60,8 @@ def test_grid_is_the_union_of_the_noise_kinds():
 
 
 FAST = [
+    "--n-envs",
+    "8",
     "-n",
     "1200",
     "--eval-freq",
@@ -74,6 +76,14 @@ FAST = [
     "buffer_size:1000",
     "model_gradient_steps:1",
 ]
+
+
+def test_env_backend_reaches_every_run(tmp_path):
+    folder = str(tmp_path / "sweep")
+    args = ["--tasks", "speaker_listener", "--algos", "maddpg", "--seeds", "0", "-f", folder, "--workers", "1"]
+    assert sweep.main([*args, "--env-backend", "mpe2", *FAST, "-n", "400"]) == 0
+    with open(os.path.join(folder, "maddpg", "speaker_listener_none_s0", "run.yml")) as f:
+        assert yaml.safe_load(f)["backend"] == "mpe2"
 
 
 def _results(folder):

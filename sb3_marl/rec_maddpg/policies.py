@@ -71,6 +71,62 @@ class RecurrentCritic(nn.Module):
         return self.head(h_new), h_new, c_new
 
 
+class StackedRecurrentCritics:
+    """The agents' :class:`RecurrentCritic` weights stacked along a leading agent axis, for the passes that need
+    no fused ``nn.LSTM``: the states along the episodes (no gradient) and the one-step branches (batched ``bmm``
+    over agents). Built from the critics at call time, so it always holds their current parameters.
+
+    :param critics: one critic per agent (same sizes)
+    """
+
+    def __init__(self, critics: nn.ModuleList) -> None:
+        def stack(get) -> th.Tensor:
+            return th.stack([get(c) for c in critics])
+
+        self.enc_w = stack(lambda c: c.encoder[0].weight.T)  # (A, in, H)
+        self.enc_b = stack(lambda c: c.encoder[0].bias).unsqueeze(1)
+        self.w_ih = stack(lambda c: c.lstm.weight_ih_l0.T)  # (A, H, 4H)
+        self.w_hh = stack(lambda c: c.lstm.weight_hh_l0.T)
+        self.b = stack(lambda c: c.lstm.bias_ih_l0 + c.lstm.bias_hh_l0).unsqueeze(1)
+        self.head_w = stack(lambda c: c.head.weight.T)  # (A, H, 1)
+        self.head_b = stack(lambda c: c.head.bias).unsqueeze(1)
+        self.h0 = stack(lambda c: c.h0)  # (A, H)
+        self.c0 = stack(lambda c: c.c0)
+
+    def _gates_input(self, x: th.Tensor) -> th.Tensor:
+        """``W_ih relu(W_enc x)`` + both biases for ``x`` ``(A, N, in)`` -> ``(A, N, 4H)``."""
+        z = th.relu(th.baddbmm(self.enc_b, x, self.enc_w))
+        return th.baddbmm(self.b, z, self.w_ih)
+
+    @staticmethod
+    def _cell(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        i, f, g, o = gates.chunk(4, dim=-1)
+        c_new = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
+        return th.sigmoid(o) * th.tanh(c_new), c_new
+
+    def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Every agent's LSTM states along episodes ``x`` ``(A, B, L, in)``: ``h``, ``c`` ``(A, B, L + 1, H)``,
+        index 0 the learned initial state (no gradient)."""
+        a, b, length, _ = x.shape
+        with th.no_grad():
+            x_proj = self._gates_input(x.reshape(a, b * length, -1)).reshape(a, b, length, -1)
+            h = self.h0.unsqueeze(1).expand(a, b, -1)
+            c = self.c0.unsqueeze(1).expand(a, b, -1)
+            hs, cs = [h], [c]
+            for t in range(length):
+                h, c = self._cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c)
+                hs.append(h)
+                cs.append(c)
+            return th.stack(hs, dim=2), th.stack(cs, dim=2)
+
+    def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> th.Tensor:
+        """One step of every agent's critic from ``(h, c)`` for inputs ``x`` ``(A, ..., in)``: ``Q`` ``(A, ..., 1)``."""
+        a, lead = x.shape[0], x.shape[1:-1]
+        gates = th.baddbmm(self._gates_input(x.reshape(a, -1, x.shape[-1])), h.reshape(a, -1, h.shape[-1]), self.w_hh)
+        h_new, _ = self._cell(gates, c.reshape(a, -1, c.shape[-1]))
+        return th.baddbmm(self.head_b, h_new, self.head_w).reshape(a, *lead, 1)
+
+
 class MlpLstmPolicy(MultiAgentPolicy):
     """Per agent an MLP actor ``mu_i(o_i)`` and a recurrent centralized critic (:class:`RecurrentCritic`).
 
@@ -93,4 +149,4 @@ class MlpLstmPolicy(MultiAgentPolicy):
         return data
 
 
-__all__ = ["MlpLstmPolicy", "RecurrentCritic"]
+__all__ = ["MlpLstmPolicy", "RecurrentCritic", "StackedRecurrentCritics"]

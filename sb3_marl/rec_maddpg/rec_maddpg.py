@@ -14,7 +14,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_marl.common.buffers import MultiAgentSamples
 from sb3_marl.maddpg.maddpg import MADDPG
-from sb3_marl.rec_maddpg.policies import MlpLstmPolicy
+from sb3_marl.rec_maddpg.policies import MlpLstmPolicy, StackedRecurrentCritics
 
 
 class RecMADDPG(MADDPG):
@@ -64,12 +64,10 @@ class RecMADDPG(MADDPG):
         critics = self.policy.critics_target
         if self.thesis_code_compat:
             return th.stack([critic.sequence(x)[0] for critic, x in zip(critics, next_inputs)])
-        stored = self.policy.critic_inputs_all(batch.obs, batch.actions)
-        q_next = []
-        for critic, x, x_next in zip(critics, stored, next_inputs):
-            h_all, c_all = critic.states(x)
-            q_next.append(critic.step(x_next, h_all[:, 1:], c_all[:, 1:])[0])
-        return th.stack(q_next)
+        # one batched pass over all agents: the states along the stored episodes, then the branched steps
+        stacked = StackedRecurrentCritics(critics)
+        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
+        return stacked.step(next_inputs, h_all[:, :, 1:], c_all[:, :, 1:])
 
     def _q_branch(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
         """Eq 3.6. Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at
@@ -86,9 +84,6 @@ class RecMADDPG(MADDPG):
                     steps.append(q_t)
                 q_all.append(th.stack(steps, dim=1))
             return th.stack(q_all)
-        stored = self.policy.critic_inputs_all(batch.obs, batch.actions)
-        q = []
-        for critic, x, x_branch in zip(critics, stored, branch_inputs):
-            h_all, c_all = critic.states(x)
-            q.append(critic.step(x_branch, h_all[:, :-1], c_all[:, :-1])[0])
-        return th.stack(q)
+        stacked = StackedRecurrentCritics(critics)
+        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
+        return stacked.step(branch_inputs, h_all[:, :, :-1], c_all[:, :, :-1])

@@ -6,6 +6,7 @@ task, algorithm and seed. Each cell is a normal zoo run named after its paramete
 (``<log-folder>/<algo>/<task>_<noise>_s<seed>``) that can be inspected, resumed or rendered on its own. Any
 other flag is passed to every zoo run (e.g. ``-n 300000 --eval-freq 5000``).
 
+``--env-backend batched|mpe2`` is the zoo's ``--backend`` (env simulation) for every run.
 ``--backend ray [--address ...]`` runs one Ray task per run (``pip install 'sb3-marl[ray]'``); the log folder
 must then be storage that every node sees. Rerunning the same sweep skips finished runs and resumes interrupted
 ones; a failing run is recorded with its error and the others go on. ``<log-folder>/sweep_results.csv`` (one row
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_marl.common.env_adapter import BACKENDS
 from sb3_marl.envs import known_tasks
 from sb3_marl.zoo.config import ALGOS
 from sb3_marl.zoo.train import RUN_FILE
@@ -165,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
     parser.add_argument("--backend", default="local", choices=("local", "ray"), help="local process pool or Ray")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    parser.add_argument(
+        "--env-backend",
+        default=None,
+        choices=BACKENDS,
+        help="env simulation of every run (the zoo's --backend; default: the zoo's, auto)",
+    )
     return parser
 
 
@@ -218,6 +226,8 @@ def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, passthrough = parser.parse_known_args(argv)
+    if args.env_backend is not None:
+        passthrough = [*passthrough, "--backend", args.env_backend]
     if args.grid:
         from_file = grid_from_file(args.grid, parser)
         for key in ("tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau"):
