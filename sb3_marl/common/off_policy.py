@@ -401,9 +401,9 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         layout = policy.model_layout.to(batch.obs.device)
         logits = policy.agent_models(policy.model_obs(batch.obs))
         targets = policy.model_targets(batch.actions)
-        log_prob = layout.per_member(layout.relaxed_log_prob(logits, targets, temperature=1.0))
-        entropy = layout.per_member(layout.entropy(logits))
-        return -log_prob.mean(1) - self.model_entropy_coef * entropy.mean(1), logits
+        log_prob, entropy = layout.log_prob_and_entropy(logits, targets, temperature=1.0)
+        per_member = layout.per_member(log_prob + self.model_entropy_coef * entropy)  # (pairs, B)
+        return -per_member.mean(1), logits
 
     def _train_agent_models(self) -> dict[str, float]:
         """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view, all

@@ -19,10 +19,14 @@ from collections.abc import Iterator, Sequence
 import torch as th
 from torch import nn
 
+#: the logit of padding entries: exp() of it is exactly 0 in float32, and unlike -inf it keeps every product
+#: and gradient finite (0 * -inf would be NaN)
+PAD_LOGIT = -1e9
+
 
 def _softmax(z: th.Tensor) -> th.Tensor:
     """Softmax over a short last axis: torch's kernel is ~4x slower than these elementwise ops there (a few
-    entries per sub-space); ``-inf`` entries (padding) get 0."""
+    entries per sub-space); padding entries get 0."""
     e = (z - z.amax(-1, keepdim=True)).exp()
     return e / e.sum(-1, keepdim=True)
 
@@ -165,8 +169,9 @@ class SegmentedSimplex:
     """The sub-spaces (simplices) of ``G`` members' action vectors, laid out as one padded ``(..., S, K)`` tensor.
 
     Member ``g``'s action has sub-spaces ``splits[g]``; ``S`` is the number of sub-spaces of all members and ``K``
-    the largest. :meth:`gather` takes stacked logits ``(G, ..., D_max)`` into ``(..., S, K)`` (padding ``-inf``),
-    :meth:`scatter` takes ``(..., S, K)`` back to the members' concatenated vectors ``(..., sum D_g)``.
+    the largest. :meth:`gather` takes stacked logits ``(G, ..., D_max)`` into ``(..., S, K)`` (padding
+    :data:`PAD_LOGIT`), :meth:`scatter` takes ``(..., S, K)`` back to the members' concatenated vectors
+    ``(..., sum D_g)``.
 
     :param splits: per member, the sizes of its sub-spaces
     :param width: ``D_max``, the padded width of a member's action in the stacked tensor
@@ -176,7 +181,7 @@ class SegmentedSimplex:
         self.splits = tuple(tuple(int(k) for k in split) for split in splits)
         self.n_members, self.width = len(self.splits), int(width)
         self.k_max = max(k for split in self.splits for k in split)
-        pad = self.n_members * self.width  # index of the -inf column appended to the flattened logits
+        pad = self.n_members * self.width  # index of the padding column appended to the flattened logits
         source, sizes, out_index, member_of = [], [], [], []
         for g, split in enumerate(self.splits):
             offset = 0
@@ -192,7 +197,12 @@ class SegmentedSimplex:
         self.out_index = th.tensor(out_index, dtype=th.long)
         self.sizes = th.tensor(sizes, dtype=th.float32)
         self.member_of = th.tensor(member_of, dtype=th.long)
-        self.valid = th.arange(self.k_max).unsqueeze(0) < self.sizes.unsqueeze(1)  # (S, K)
+        self.valid = (th.arange(self.k_max).unsqueeze(0) < self.sizes.unsqueeze(1)).float()  # (S, K)
+        # where each padded segment entry takes its value from a concatenated vector (the last index: a 1)
+        total = sum(sizes)
+        value_index = th.full((self.n_segments * self.k_max,), total, dtype=th.long)
+        value_index[self.out_index] = th.arange(total)
+        self.value_index = value_index
         # per member, its entries in the concatenated vector (to put values back into a padded stack)
         self.member_dims = tuple(sum(split) for split in self.splits)
         # Every sub-space the same size and every member's action the full width (spread, reference): the
@@ -207,18 +217,18 @@ class SegmentedSimplex:
             return self
         if device not in self._on:
             moved = copy.copy(self)
-            for name in ("source", "out_index", "sizes", "member_of", "valid"):
+            for name in ("source", "out_index", "sizes", "member_of", "valid", "value_index"):
                 setattr(moved, name, getattr(self, name).to(device))
             moved._on = {}
             self._on[device] = moved
         return self._on[device]
 
     def gather(self, stacked: th.Tensor) -> th.Tensor:
-        """``(G, ..., D_max)`` -> ``(..., S, K)`` with ``-inf`` in the padding."""
+        """``(G, ..., D_max)`` -> ``(..., S, K)`` with :data:`PAD_LOGIT` in the padding."""
         if self.uniform:
             return stacked.movedim(0, -2).reshape(*stacked.shape[1:-1], self.n_segments, self.k_max)
         flat = stacked.movedim(0, -2).reshape(*stacked.shape[1:-1], self.n_members * self.width)
-        flat = th.cat([flat, flat.new_full((*flat.shape[:-1], 1), -math.inf)], dim=-1)
+        flat = th.cat([flat, flat.new_full((*flat.shape[:-1], 1), PAD_LOGIT)], dim=-1)
         return flat.index_select(-1, self.source).reshape(*flat.shape[:-1], self.n_segments, self.k_max)
 
     def gather_values(self, values: th.Tensor) -> th.Tensor:
@@ -226,8 +236,7 @@ class SegmentedSimplex:
         if self.uniform:
             return values.reshape(*values.shape[:-1], self.n_segments, self.k_max)
         flat = th.cat([values, values.new_ones((*values.shape[:-1], 1))], dim=-1)
-        index = th.full((self.n_segments * self.k_max,), values.shape[-1], dtype=th.long, device=values.device)
-        index[self.out_index] = th.arange(values.shape[-1], device=values.device)
+        index = self.value_index if self.value_index.device == values.device else self.value_index.to(values.device)
         return flat.index_select(-1, index).reshape(*values.shape[:-1], self.n_segments, self.k_max)
 
     def scatter(self, segments: th.Tensor) -> th.Tensor:
@@ -247,25 +256,30 @@ class SegmentedSimplex:
         gumbel = -th.log(-th.log(u + 1e-20) + 1e-20)
         return self.scatter(_softmax((z + gumbel) / temperature))
 
+    def log_prob_and_entropy(
+        self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Per sub-space ``(..., S)``: the Gumbel-Softmax log density of ``values`` (concatenated, ``(..., sum D_g)``)
+        under stacked ``logits`` (see :func:`sb3_marl.common.distributions.relaxed_log_prob`), and the entropy of the
+        categorical softmax(logits) (the agent-model loss, eq 2.27 / 3.7, from one log-softmax)."""
+        valid, k = self.valid, self.sizes
+        log_pi = _log_softmax(self.gather(logits))
+        log_y = th.log(self.gather_values(values).clamp_min(eps))  # 0 in the padding
+        body = ((log_pi - (temperature + 1.0) * log_y) * valid).sum(-1)
+        const = th.lgamma(k) + (k - 1) * math.log(temperature)
+        log_prob = const + body - k * _logsumexp(log_pi - temperature * log_y)
+        entropy = -(log_pi.exp() * log_pi * valid).sum(-1)
+        return log_prob, entropy
+
     def relaxed_log_prob(
         self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
     ) -> th.Tensor:
-        """Gumbel-Softmax log density of ``values`` (concatenated, ``(..., sum D_g)``) under stacked ``logits``,
-        per sub-space ``(..., S)`` (see :func:`sb3_marl.common.distributions.relaxed_log_prob`)."""
-        valid, k = self.valid, self.sizes
-        log_pi = _log_softmax(self.gather(logits))
-        log_y = th.log(self.gather_values(values).clamp_min(eps))
-        log_t = math.log(temperature)
-        zero = th.zeros((), device=log_pi.device)
-        body = (th.where(valid, log_pi, zero) - (temperature + 1.0) * log_y).sum(-1)  # log y = 0 in the padding
-        const = th.lgamma(k) + (k - 1) * log_t
-        return const + body - k * _logsumexp(log_pi - temperature * log_y)
+        """Gumbel-Softmax log density per sub-space ``(..., S)`` (see :meth:`log_prob_and_entropy`)."""
+        return self.log_prob_and_entropy(logits, values, temperature, eps)[0]
 
     def entropy(self, logits: th.Tensor) -> th.Tensor:
         """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""
         log_p = _log_softmax(self.gather(logits))
-        # the padding (log p = -inf) is zeroed before the product: 0 * -inf would poison the gradient
-        log_p = th.where(self.valid, log_p, th.zeros((), device=log_p.device))
         return -(log_p.exp() * log_p * self.valid).sum(-1)
 
     def per_member(self, per_segment: th.Tensor) -> th.Tensor:

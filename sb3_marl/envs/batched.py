@@ -219,14 +219,24 @@ class Spread(BatchedScenario):
 
     def _min_distances(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         """``(n, landmarks)``: each landmark's distance to its nearest agent."""
-        return sim.cache("min_dist", lambda: _dist(sim.pos[:, : self.n, None], sim.pos[:, None, self.n :]).min(axis=1))
+
+        def compute() -> np.ndarray:
+            p = sim.pos.transpose(2, 1, 0)  # (2, entities, envs): the inner loops run over the copies
+            d = p[:, : self.n, None, :] - p[:, None, self.n :, :]
+            return np.sqrt(d[0] * d[0] + d[1] * d[1]).min(axis=0).T
+
+        return sim.cache("min_dist", compute)
 
     def _collisions(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         """``(n, agents, agents)``: overlapping pairs (``is_collision``), the diagonal excluded."""
-        agents = sim.pos[:, : self.n]
-        hits = _dist(agents[:, :, None], agents[:, None, :]) < 2 * self.size[0]
-        hits[:, self._diag, self._diag] = False
-        return hits
+        p = sim.pos[:, : self.n].transpose(2, 1, 0)
+        d = p[:, :, None, :] - p[:, None, :, :]
+        hits = (np.sqrt(d[0] * d[0] + d[1] * d[1]) < 2 * self.size[0]) & self._off_diagonal
+        return hits.transpose(2, 0, 1)
+
+    @property
+    def _off_diagonal(self) -> np.ndarray:
+        return ~np.eye(self.n, dtype=bool)[:, :, None]
 
     @property
     def _diag(self) -> np.ndarray:
@@ -288,7 +298,7 @@ class SpreadTask(Spread):
         return [obs[:, i] for i in range(n)]
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
-        pairs = np.triu(self._collisions(sim)).sum(axis=(1, 2))
+        pairs = self._collisions(sim).sum(axis=(1, 2)) // 2  # each overlapping pair counted once
         reward = self._global_reward(sim) - pairs
         return np.repeat(reward[:, None], self.n, axis=1)
 
@@ -325,6 +335,18 @@ def batched_unsupported(task: str, env_kwargs: dict[str, Any]) -> str | None:
             continue
         return f"{key}={value!r} is not implemented by the batched backend for task {task!r}"
     return None
+
+
+class _Copies:
+    """Some copies of a :class:`BatchedParticleVecEnv`, with the attributes the scenarios' observations read."""
+
+    def __init__(self, sim: BatchedParticleVecEnv, idx: np.ndarray) -> None:
+        self.pos, self.vel, self.comm, self.goals = sim.pos[idx], sim.vel[idx], sim.comm[idx], sim.goals[idx]
+        self.num_envs = len(idx)
+        self.rows = np.arange(self.num_envs)
+
+    def cache(self, key: str, compute: Any) -> np.ndarray:
+        return compute()
 
 
 class BatchedParticleVecEnv(VecEnv):
@@ -389,9 +411,10 @@ class BatchedParticleVecEnv(VecEnv):
         self._uniform_agents = len(set(zip(sc.movable, sc.silent, self.agent_spec.action_dims))) == 1
         colliders = [e for e in range(self.n_entities) if sc.collide[e]]
         self._colliders = np.array(colliders, dtype=np.int64)
-        self._collider_diag = np.arange(len(colliders))
         sizes = np.array([sc.size[e] for e in colliders])
-        self._contact_dist = np.add.outer(sizes, sizes)
+        self._contact_dist = np.add.outer(sizes, sizes)[:, :, None]
+        self._collider_eye = np.eye(len(colliders))[:, :, None]
+        self._collider_off = 1.0 - self._collider_eye
         # contacts only push movable entities (the agents); landmarks here never move
         self._collider_movable = np.array([k for k, e in enumerate(colliders) if self._entity_movable(e)], dtype=int)
         self._collider_agents = self._colliders[self._collider_movable]
@@ -443,13 +466,13 @@ class BatchedParticleVecEnv(VecEnv):
         force = agent_force
         c = self._colliders
         if len(c) > 1:
-            pos = self.pos[:, c]
-            delta = pos[:, :, None, :] - pos[:, None, :, :]  # (envs, a, b, 2): a minus b
-            dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
-            dist[:, self._collider_diag, self._collider_diag] = 1.0  # an entity does not collide with itself
+            # components first and copies last, (2, a, b, envs): numpy's inner loops then run over the copies
+            pos = self.pos[:, c].transpose(2, 1, 0)
+            delta = pos[:, :, None, :] - pos[:, None, :, :]  # a minus b
+            dist = np.sqrt(delta[0] * delta[0] + delta[1] * delta[1]) + self._collider_eye  # no self-contact
             penetration = np.logaddexp(0, -(dist - self._contact_dist) / CONTACT_MARGIN) * CONTACT_MARGIN
-            penetration[:, self._collider_diag, self._collider_diag] = 0.0
-            contact = (CONTACT_FORCE * delta / dist[..., None] * penetration[..., None]).sum(axis=2)
+            penetration *= self._collider_off
+            contact = (CONTACT_FORCE * delta / dist * penetration).sum(axis=2).transpose(2, 1, 0)  # (envs, a, 2)
             force = force.copy()
             force[:, self._collider_agents] += contact[:, self._collider_movable]
         m = self._moving  # only agents move in these scenarios; their mass is 1
@@ -467,9 +490,11 @@ class BatchedParticleVecEnv(VecEnv):
             value = self._cache[key] = compute()
         return value
 
-    def _observe(self) -> OrderedDict[str, np.ndarray]:
+    def _observe(self, sim: Any = None) -> OrderedDict[str, np.ndarray]:
+        """The observations of all copies (or of the copies of a :class:`_Copies` view)."""
         return OrderedDict(
-            (name, obs.astype(np.float32)) for name, obs in zip(self.agent_spec.names, self.scenario.observations(self))
+            (name, obs.astype(np.float32, copy=False))
+            for name, obs in zip(self.agent_spec.names, self.scenario.observations(sim or self))
         )
 
     # -- VecEnv API --------------------------------------------------------------------------------------
@@ -510,25 +535,27 @@ class BatchedParticleVecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{"agent_rewards": r} for r in agent_rewards]
         done_idx = np.flatnonzero(dones)
         if len(done_idx):
-            now = time.time()
-            for k in done_idx:
+            # the done copies' values taken once, then handed out as views (no per-copy copies)
+            terminal = {name: o[done_idx] for name, o in obs.items()}
+            returns = self.episode_returns[done_idx]
+            mean_returns = np.round(self.episode_mean_returns[done_idx], 6).tolist()
+            lengths = self.steps[done_idx].tolist()
+            elapsed = np.round(time.time() - self.episode_starts[done_idx], 6).tolist()
+            truncated_done = truncated[done_idx].tolist()
+            success_done = terminated[done_idx].tolist()
+            for j, k in enumerate(done_idx):
                 info = infos[k]
-                info["agent_returns"] = self.episode_returns[k].copy()
-                info["terminal_observation"] = OrderedDict((name, o[k].copy()) for name, o in obs.items())
-                info["TimeLimit.truncated"] = bool(truncated[k])
-                episode = {
-                    "r": round(float(self.episode_mean_returns[k]), 6),
-                    "l": int(self.steps[k]),
-                    "t": round(now - self.episode_starts[k], 6),
-                }
+                info["agent_returns"] = returns[j]
+                info["terminal_observation"] = OrderedDict((name, t[j]) for name, t in terminal.items())
+                info["TimeLimit.truncated"] = truncated_done[j]
+                episode = {"r": mean_returns[j], "l": lengths[j], "t": elapsed[j]}
                 if sc.has_success:
-                    info["is_success"] = bool(terminated[k])
-                    episode["is_success"] = info["is_success"]
+                    info["is_success"] = episode["is_success"] = success_done[j]
                 info["episode"] = episode
             self._reset_copies(done_idx)
-            fresh = self._observe()
+            fresh = self._observe(_Copies(self, done_idx))  # only the restarted copies
             for name in obs:
-                obs[name][done_idx] = fresh[name][done_idx]
+                obs[name][done_idx] = fresh[name]
         self._obs = obs
         return obs, rewards.astype(np.float32), dones, infos
 
