@@ -3,8 +3,9 @@
     python benchmarks/throughput.py all [--threads 1] [--steps 1500000]
     python benchmarks/throughput.py env | run | updates | rec-floor
 
-1. ``env``: env steps/s of one mpe2 env (our adapter around mpe2, ``make_vec_env(backend="mpe2")``) and of the
-   batched simulator at 1, 16, 256 and 1024 copies, per thesis task, under random soft actions.
+1. ``env``: env steps/s of one mpe2 env (``make_vec_env(backend="mpe2")``: our adapter around the thesis task on
+   mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
+   per thesis task and per mpe2 original, under random soft actions.
 2. ``run``: wall time of a whole training run with the thesis settings (``zoo_configs/<algo>.yml``) on spread,
    evaluation included (50 deterministic episodes every 1000 env steps, as one batch), split into env,
    inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it).
@@ -37,6 +38,8 @@ ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results")
 RESULT_FILE = os.path.join(RESULTS, "throughput.json")
 TASKS = ("speaker_listener", "reference", "spread")
+#: the mpe2 originals of the thesis tasks (through mpe2's own AEC-to-parallel env on the mpe2 path)
+ORIGINALS = ("simple_speaker_listener_v4", "simple_reference_v3", "simple_spread_v3")
 COPIES = (1, 16, 256, 1024)
 #: the last commit with one network per agent (ModuleLists), the "naive" update
 NAIVE_REF = "2f48c93"
@@ -102,7 +105,7 @@ def bench_env(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     print("| task | mpe2, 1 env | " + " | ".join(f"batched, {n}" for n in COPIES) + " | batched 256 / mpe2 |")
     print("|---|---:|" + "---:|" * len(COPIES) + "---:|")
-    for task in TASKS:
+    for task in TASKS + ORIGINALS:
         row = {"task": task, "mpe2_1": env_rate(task, "mpe2", 1, args.seconds)}
         for n in COPIES:
             row[f"batched_{n}"] = env_rate(task, "batched", n, args.seconds)
