@@ -24,10 +24,6 @@ from sb3_marl.common.stacked import SegmentedSimplex, StackedMember, StackedMLP
 CRITIC_INPUTS = ("joint", "local")
 
 
-def _bounds(sl: slice) -> tuple[int, int]:
-    return sl.start, sl.stop
-
-
 def _slice_index(slices: list[slice], width: int, pad: int) -> th.Tensor:
     """``(members, width)``: the entries of each member's slice, then ``pad`` (the zero column) up to ``width``."""
     rows = []
@@ -188,15 +184,17 @@ class MultiAgentPolicy(BasePolicy):
             )
             # entries of the concatenated model targets in the flattened (view, joint action) of a batch
             flat = [
-                i * spec.joint_action_dim + k for i, j in self.model_pairs for k in range(*_bounds(self.act_slices[j]))
+                i * spec.joint_action_dim + k
+                for i, j in self.model_pairs
+                for k in range(self.act_slices[j].start, self.act_slices[j].stop)
             ]
             self.register_buffer("_model_target_index", th.tensor(flat, dtype=th.long))
         if self.critic_inputs == "local":
             dims = [spec.obs_dims[i] + spec.action_dims[i] for i in range(n)]
             index = []
             for i in range(n):
-                own = list(range(*_bounds(self.obs_slices[i])))
-                own += [spec.joint_obs_dim + k for k in range(*_bounds(self.act_slices[i]))]
+                own = list(range(self.obs_slices[i].start, self.obs_slices[i].stop))
+                own += [spec.joint_obs_dim + k for k in range(self.act_slices[i].start, self.act_slices[i].stop)]
                 index.append(own + [spec.joint_obs_dim + spec.joint_action_dim] * (max(dims) - len(own)))
             self.register_buffer("_local_critic_index", th.tensor(index, dtype=th.long))
 

@@ -213,6 +213,10 @@ class Spread(BatchedScenario):
         self.size = (0.15,) * N + (0.05,) * N
         self.n_landmarks = N
         self.dim_c = 2
+        # index tables of the observations and rewards, built once (they are read at every step)
+        self._diag = np.arange(N)
+        self._others = np.array([[j for j in range(N) if j != i] for i in range(N)])  # each agent's others
+        self._off_diagonal = ~np.eye(N, dtype=bool)[:, :, None]
 
     def reset(self, sim: BatchedParticleVecEnv, idx: np.ndarray, rng: np.random.Generator) -> None:
         self._uniform_positions(sim, idx, rng)
@@ -233,19 +237,6 @@ class Spread(BatchedScenario):
         d = p[:, :, None, :] - p[:, None, :, :]
         hits = (np.sqrt(d[0] * d[0] + d[1] * d[1]) < 2 * self.size[0]) & self._off_diagonal
         return hits.transpose(2, 0, 1)
-
-    @property
-    def _off_diagonal(self) -> np.ndarray:
-        return ~np.eye(self.n, dtype=bool)[:, :, None]
-
-    @property
-    def _diag(self) -> np.ndarray:
-        return np.arange(self.n)
-
-    @property
-    def _others(self) -> np.ndarray:
-        """``(n, n - 1)``: the other agents of each agent, in world order."""
-        return np.array([[j for j in range(self.n) if j != i] for i in range(self.n)])
 
     def _global_reward(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         min_dists = self._min_distances(sim)
