@@ -1,12 +1,14 @@
 """Learning benchmark: success rate vs env steps with the thesis settings, per seed, resumable.
 
     python benchmarks/learning.py --algo maddpg --task speaker_listener --seeds 0,1,2
+    python benchmarks/learning.py --algo rec_maddpg --task reference --other-act-tau 5
 
 Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
-``benchmarks/results/learning_<algo>_<task><tag>_s<seed>.json``. Rerunning the command resumes unfinished seeds from
-their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run as one
-batch of envs every ``--eval-freq`` env steps.
+``benchmarks/results/learning_<algo>_<task><noise><tag>_s<seed>.json`` (``<noise>``: ``_obs<sigma>`` and/or
+``_act<tau>`` when the other agents are observed with noise, thesis §3.1). Rerunning the command resumes unfinished
+seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run
+as one batch of envs every ``--eval-freq`` env steps.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
+
+from sb3_marl.common.observation_model import validate_noise
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -41,6 +45,16 @@ def evaluate(model: Any, task: str, n_episodes: int, seed: int) -> tuple[float, 
     return float(result["successes"].mean()), float(result["returns"].mean())
 
 
+def noise_tag(args: dict[str, Any]) -> str:
+    """``_obs<sigma>`` / ``_act<tau>`` for runs with noise on the other agents, empty without."""
+    tag = ""
+    if args.get("other_obs_sigma"):
+        tag += f"_obs{args['other_obs_sigma']:g}"
+    if args.get("other_act_tau") is not None:
+        tag += f"_act{args['other_act_tau']:g}"
+    return tag
+
+
 def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     import torch as th
 
@@ -55,7 +69,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         algo_cls["rec_maddpg"] = RecMADDPG
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
-    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{args['tag']}_s{seed}")
+    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
     result_path, ckpt_path, buffer_path = f"{stem}.json", f"{stem}_ckpt.zip", f"{stem}_buffer.pkl"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
     if os.path.exists(result_path):
@@ -64,7 +78,13 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         if result.get("finished"):
             return result
     env = make_vec_env(task, n_envs=args["n_envs"], seed=seed, backend=args.get("backend", "auto"))
-    kwargs = dict(seed=seed, use_agent_models=args["agent_models"], device="cpu")
+    kwargs = dict(
+        seed=seed,
+        use_agent_models=args["agent_models"],
+        other_obs_sigma=args.get("other_obs_sigma", 0.0),
+        other_act_tau=args.get("other_act_tau"),
+        device="cpu",
+    )
     if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
         model = cls.load(ckpt_path, env=env, device="cpu")
         model.load_replay_buffer(buffer_path)
@@ -75,7 +95,15 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         model = cls("MlpPolicy" if args["algo"] == "maddpg" else "MlpLstm", env, **kwargs)
         done_steps = 0
         result = {"evaluations": [], "wall_time": 0.0}
-    result.update(algo=args["algo"], task=task, seed=seed, n_envs=args["n_envs"], agent_models=args["agent_models"])
+    result.update(
+        algo=args["algo"],
+        task=task,
+        seed=seed,
+        n_envs=args["n_envs"],
+        agent_models=args["agent_models"],
+        other_obs_sigma=args.get("other_obs_sigma", 0.0),
+        other_act_tau=args.get("other_act_tau"),
+    )
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
     while model.num_timesteps < total:
         start = time.time()
@@ -132,12 +160,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--tag", default="", help="suffix of the result files (e.g. _nenvs16 for a variant)")
+    parser.add_argument("--other-obs-sigma", type=float, default=0.0, help="Gaussian std on the others' observations")
+    parser.add_argument(
+        "--other-act-tau", type=float, default=None, help="Gumbel-Softmax temperature on the others' actions"
+    )
     parser.add_argument("--backend", default="auto", choices=["auto", "batched", "mpe2"], help="env simulation")
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
         parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    try:
+        validate_noise(args.other_obs_sigma, args.other_act_tau)
+    except ValueError as err:
+        parser.error(str(err))
     os.makedirs(RESULTS, exist_ok=True)
     jobs = [
         dict(
@@ -153,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             threads=args.threads,
             tag=args.tag,
             backend=args.backend,
+            other_obs_sigma=args.other_obs_sigma,
+            other_act_tau=args.other_act_tau,
         )
         for s in seeds
     ]
@@ -162,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nmachine: {machine()}")
     print(
         f"{args.algo} on {args.task}, {args.timesteps} env steps, n_envs={args.n_envs}, "
-        f"agent models {'on' if not args.no_agent_models else 'off'}"
+        f"agent models {'on' if not args.no_agent_models else 'off'}, "
+        f"other_obs_sigma={args.other_obs_sigma:g}, other_act_tau={args.other_act_tau}"
     )
     print("| seed | final success | best success | first step >= 0.9 | final return | env steps/s | wall time (s) |")
     print("|---|---|---|---|---|---|---|")
@@ -183,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
     atomic_write_json(
-        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}{args.tag}_summary.json"),
+        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}{noise_tag(vars(args))}{args.tag}_summary.json"),
         {"machine": machine(), "args": vars(args), "runs": rows},
     )
     return 0
