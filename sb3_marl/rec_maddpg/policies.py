@@ -2,11 +2,33 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch as th
-import torch.nn.functional as F
 from torch import nn
 
 from sb3_marl.common.policies import MultiAgentPolicy
+
+
+def cell_input_doubling(hidden_dim: int, like: th.Tensor) -> th.Tensor:
+    """``(4H,)`` factors that double the cell-input block ``g`` of LSTM pre-activations (PyTorch's gate order
+    i, f, g, o) for :func:`lstm_cell`. Doubling is exact in floating point."""
+    scale = th.ones(4 * hidden_dim, dtype=like.dtype, device=like.device)
+    scale[2 * hidden_dim : 3 * hidden_dim] = 2.0
+    return scale
+
+
+def lstm_cell(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """The LSTM cell update ``c' = s(f) c + s(i) tanh(g)``, ``h' = s(o) tanh(c')`` from pre-activations ``gates``
+    ``(..., 4H)`` whose ``g`` block is doubled (:func:`cell_input_doubling`).
+
+    ``tanh(x) = 2 sigmoid(2x) - 1`` (equal to float rounding, ~2e-7) lets one sigmoid over all four gates replace
+    three sigmoids on strided gate views and two tanh: torch's CPU tanh is ~5x slower than its sigmoid, and this
+    cell measured 3x faster (35 -> 12 ms for 3 x 6400 x 64 states, 1 thread).
+    """
+    i, f, g, o = th.sigmoid(gates).chunk(4, dim=-1)
+    c_new = f * c + i * (2 * g - 1)
+    return o * (2 * th.sigmoid(2 * c_new) - 1), c_new
 
 
 class RecurrentCritic(nn.Module):
@@ -42,19 +64,8 @@ class RecurrentCritic(nn.Module):
     def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """All LSTM states along episodes ``x`` ``(B, L, in)``: ``h``, ``c`` ``(B, L + 1, H)``, index 0 the initial
         state and index t the state after step t. No gradient (targets and branched actor losses only)."""
-        lstm = self.lstm
-        with th.no_grad():
-            # nn.LSTM returns no cell states: step the cell along time, the input projection done once.
-            x_proj = F.linear(self.encoder(x), lstm.weight_ih_l0, lstm.bias_ih_l0)
-            h, c = self.initial_state((x.shape[0],))
-            hs, cs = [h], [c]
-            for t in range(x.shape[1]):
-                i, f, g, o = (x_proj[:, t] + F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)).chunk(4, dim=-1)
-                c = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
-                h = th.sigmoid(o) * th.tanh(c)
-                hs.append(h)
-                cs.append(c)
-            return th.stack(hs, dim=1).detach(), th.stack(cs, dim=1).detach()
+        h, c = StackedRecurrentCritics([self]).states(x.unsqueeze(0))
+        return h[0], c[0]
 
     def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """One step from ``(h, c)`` for inputs ``x`` with any leading shape (e.g. every (b, t) at once).
@@ -65,9 +76,7 @@ class RecurrentCritic(nn.Module):
         gates = (
             z @ self.lstm.weight_ih_l0.T + self.lstm.bias_ih_l0 + h @ self.lstm.weight_hh_l0.T + self.lstm.bias_hh_l0
         )
-        i, f, g, o = gates.chunk(4, dim=-1)
-        c_new = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
-        h_new = th.sigmoid(o) * th.tanh(c_new)
+        h_new, c_new = lstm_cell(gates * cell_input_doubling(self.hidden_dim, gates), c)
         return self.head(h_new), h_new, c_new
 
 
@@ -79,15 +88,17 @@ class StackedRecurrentCritics:
     :param critics: one critic per agent (same sizes)
     """
 
-    def __init__(self, critics: nn.ModuleList) -> None:
+    def __init__(self, critics: Sequence[RecurrentCritic]) -> None:
         def stack(get) -> th.Tensor:
             return th.stack([get(c) for c in critics])
 
         self.enc_w = stack(lambda c: c.encoder[0].weight.T)  # (A, in, H)
         self.enc_b = stack(lambda c: c.encoder[0].bias).unsqueeze(1)
-        self.w_ih = stack(lambda c: c.lstm.weight_ih_l0.T)  # (A, H, 4H)
-        self.w_hh = stack(lambda c: c.lstm.weight_hh_l0.T)
-        self.b = stack(lambda c: c.lstm.bias_ih_l0 + c.lstm.bias_hh_l0).unsqueeze(1)
+        # the LSTM weights with the cell-input block doubled, as lstm_cell takes them
+        doubling = cell_input_doubling(critics[0].hidden_dim, self.enc_w)
+        self.w_ih = stack(lambda c: c.lstm.weight_ih_l0.T) * doubling  # (A, H, 4H)
+        self.w_hh = stack(lambda c: c.lstm.weight_hh_l0.T) * doubling
+        self.b = (stack(lambda c: c.lstm.bias_ih_l0 + c.lstm.bias_hh_l0) * doubling).unsqueeze(1)
         self.head_w = stack(lambda c: c.head.weight.T)  # (A, H, 1)
         self.head_b = stack(lambda c: c.head.bias).unsqueeze(1)
         self.h0 = stack(lambda c: c.h0)  # (A, H)
@@ -97,12 +108,6 @@ class StackedRecurrentCritics:
         """``W_ih relu(W_enc x)`` + both biases for ``x`` ``(A, N, in)`` -> ``(A, N, 4H)``."""
         z = th.relu(th.baddbmm(self.enc_b, x, self.enc_w))
         return th.baddbmm(self.b, z, self.w_ih)
-
-    @staticmethod
-    def _cell(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        i, f, g, o = gates.chunk(4, dim=-1)
-        c_new = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
-        return th.sigmoid(o) * th.tanh(c_new), c_new
 
     def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Every agent's LSTM states along episodes ``x`` ``(A, B, L, in)``: ``h``, ``c`` ``(A, B, L + 1, H)``,
@@ -114,7 +119,7 @@ class StackedRecurrentCritics:
             c = self.c0.unsqueeze(1).expand(a, b, -1)
             hs, cs = [h], [c]
             for t in range(length):
-                h, c = self._cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c)
+                h, c = lstm_cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c)
                 hs.append(h)
                 cs.append(c)
             return th.stack(hs, dim=2), th.stack(cs, dim=2)
@@ -122,8 +127,9 @@ class StackedRecurrentCritics:
     def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> th.Tensor:
         """One step of every agent's critic from ``(h, c)`` for inputs ``x`` ``(A, ..., in)``: ``Q`` ``(A, ..., 1)``."""
         a, lead = x.shape[0], x.shape[1:-1]
-        gates = th.baddbmm(self._gates_input(x.reshape(a, -1, x.shape[-1])), h.reshape(a, -1, h.shape[-1]), self.w_hh)
-        h_new, _ = self._cell(gates, c.reshape(a, -1, c.shape[-1]))
+        # accumulated in place: baddbmm would first copy the (A, N, 4H) input projection into a new tensor
+        gates = self._gates_input(x.reshape(a, -1, x.shape[-1])).baddbmm_(h.reshape(a, -1, h.shape[-1]), self.w_hh)
+        h_new, _ = lstm_cell(gates, c.reshape(a, -1, c.shape[-1]))
         return th.baddbmm(self.head_b, h_new, self.head_w).reshape(a, *lead, 1)
 
 
@@ -149,4 +155,4 @@ class MlpLstmPolicy(MultiAgentPolicy):
         return data
 
 
-__all__ = ["MlpLstmPolicy", "RecurrentCritic", "StackedRecurrentCritics"]
+__all__ = ["MlpLstmPolicy", "RecurrentCritic", "StackedRecurrentCritics", "lstm_cell"]
