@@ -36,6 +36,33 @@ FAST_MADDPG = [
 ]
 
 
+
+def test_a_wheel_install_ships_the_hyperparameters(tmp_path):
+    # Built and installed outside the repository, the zoo must still find its YAML files (package data).
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    pip = [sys.executable, "-m", "pip", "-q", "--disable-pip-version-check"]
+    subprocess.run(
+        [*pip, "wheel", "--no-deps", "--no-build-isolation", repo, "-w", str(tmp_path / "wheel")],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = glob.glob(str(tmp_path / "wheel" / "*.whl"))
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(tmp_path / "site"), wheel], check=True)
+    probe = (
+        "import os, sb3_marl.zoo.config as c; print(c.__file__); "
+        "print(c.task_hyperparams(c.default_config_file('rec_maddpg'), 'spread')['batch_size'])"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(tmp_path / "site")},
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    assert out[0].startswith(str(tmp_path / "site"))
+    assert out[1] == "256"
+
 def zoo(tmp_path, *args: str) -> int:
     return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 

@@ -1,4 +1,5 @@
-"""Hyperparameter files (``zoo_configs/<algo>.yml``), ``-params key:value`` overrides and their validation.
+"""Hyperparameter files (``sb3_marl/zoo/hyperparams/<algo>.yml``, package data as rl_zoo3's), ``-params key:value``
+overrides and their validation.
 
 Like rl_zoo3, a file maps task names (and ``default`` for any other task) to hyperparameters. Nothing is
 ``eval``-ed: YAML is read with ``safe_load``, and ``policy_kwargs`` may be a mapping or rl_zoo3's
@@ -17,10 +18,8 @@ from torch import nn
 
 from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm
 
-# zoo_configs/ at the repository root (editable install); a zoo_configs/ in the working folder otherwise.
-_REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-_REPO_CONFIGS = os.path.join(_REPO_ROOT, "zoo_configs")
-CONFIG_DIR = _REPO_CONFIGS if os.path.isdir(_REPO_CONFIGS) else os.path.join(os.getcwd(), "zoo_configs")
+# inside the package (package data), so editable and wheel installs read the same files
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams")
 ALGOS = ("rec_maddpg", "maddpg")
 
 #: keys of a task's entry that are not constructor arguments
