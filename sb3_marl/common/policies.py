@@ -143,8 +143,11 @@ class MultiAgentPolicy(BasePolicy):
         self.critics_target.load_state_dict(self.critics.state_dict())
         self.actors_target.requires_grad_(False)
         self.critics_target.requires_grad_(False)
-        # foreach Adam: one fused step over the few stacked tensors of all agents.
-        kwargs = {"foreach": True, **(self.optimizer_kwargs or {})}
+        # One step over the few stacked tensors of all agents: fused Adam (one kernel; measured 2.2 -> 1.9 ms per
+        # agent-model step on spread) unless the user picks foreach or another optimizer.
+        kwargs = dict(self.optimizer_kwargs or {})
+        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW) and "foreach" not in kwargs:
+            kwargs.setdefault("fused", True)
         self.actor_optimizer = self.optimizer_class(self.actors.parameters(), lr=lr_schedule(1), **kwargs)
         self.critic_optimizer = self.optimizer_class(self.critics.parameters(), lr=self.critic_lr, **kwargs)
         #: (i, j): agent i's model of agent j's policy (same net as agent j's actor), member k of agent_models
