@@ -103,6 +103,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         agent_models=args["agent_models"],
         other_obs_sigma=args.get("other_obs_sigma", 0.0),
         other_act_tau=args.get("other_act_tau"),
+        machine=machine(),
     )
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
     while model.num_timesteps < total:
@@ -141,9 +142,19 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
 
 
 def machine() -> str:
+    """CPU model, cores, OS, Python and torch: speeds differ several-fold between machines."""
     import torch as th
 
-    return f"{platform.platform()}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {th.__version__}"
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}, "
+        f"torch {th.__version__}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
