@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv
+from toy_envs import FiveStepEnv
 
 from sb3_marl import MADDPG
 from sb3_marl.common.buffers import MultiAgentReplayBuffer
@@ -470,7 +470,7 @@ def test_local_critics_are_independent_ddpg():
 
 
 # -- other PettingZoo action spaces ------------------------------------------------------------------------
-class MixedSpacesEnv(ParallelEnv):
+class MixedSpacesEnv(FiveStepEnv):
     """Two agents: a bounded Box action and a Discrete one; the reward is -|box - 1| for both."""
 
     metadata = {"name": "mixed_v0"}
@@ -487,27 +487,10 @@ class MixedSpacesEnv(ParallelEnv):
     def action_space(self, agent):
         return self._act[agent]
 
-    def reset(self, seed=None, options=None):
-        self.t, self.agents = 0, list(self.possible_agents)
-        return {a: np.zeros(2, np.float32) for a in self.agents}, {a: {} for a in self.agents}
-
-    def step(self, actions):
+    def reward(self, actions):
         assert self._act["pusher"].contains(actions["pusher"]), actions["pusher"]
         assert self._act["picker"].contains(actions["picker"]), actions["picker"]
-        self.t += 1
-        reward = -abs(float(actions["pusher"][0]) - 1.0)
-        done = self.t >= 5
-        obs = {a: np.full(2, self.t / 5, np.float32) for a in self.agents}
-        out = (
-            obs,
-            {a: reward for a in self.agents},
-            {a: False for a in self.agents},
-            {a: done for a in self.agents},
-            {a: {} for a in self.agents},
-        )
-        if done:
-            self.agents = []
-        return out
+        return -abs(float(actions["pusher"][0]) - 1.0)
 
 
 def test_box_and_discrete_agents():

@@ -10,10 +10,10 @@ import pytest
 import torch as th
 import yaml
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
 from scipy import stats
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
+from toy_envs import FiveStepEnv
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.envs import MultiAgentEnv
@@ -152,12 +152,11 @@ def test_bad_sweep_arguments(tmp_path, capsys):
     assert "not a sweep folder" in capsys.readouterr().err
 
 
-class ConstantRewardEnv(ParallelEnv):
+class ConstantRewardEnv(FiveStepEnv):
     """Two agents, reward 1 each at every step, 5 steps: the true returns are known."""
 
     metadata = {"name": "constant_v0"}
     possible_agents = ["a", "b"]
-    max_cycles = 5
 
     def observation_space(self, agent):
         return spaces.Box(-1, 1, (2,), np.float32)
@@ -165,24 +164,8 @@ class ConstantRewardEnv(ParallelEnv):
     def action_space(self, agent):
         return spaces.Discrete(3)
 
-    def reset(self, seed=None, options=None):
-        self.t, self.agents = 0, list(self.possible_agents)
-        return {a: np.zeros(2, np.float32) for a in self.agents}, {a: {} for a in self.agents}
-
-    def step(self, actions):
-        self.t += 1
-        done = self.t >= 5
-        obs = {a: np.full(2, self.t / 5, np.float32) for a in self.agents}
-        out = (
-            obs,
-            {a: 1.0 for a in self.agents},
-            {a: False for a in self.agents},
-            {a: done for a in self.agents},
-            {a: {} for a in self.agents},
-        )
-        if done:
-            self.agents = []
-        return out
+    def reward(self, actions):
+        return 1.0
 
 
 @pytest.mark.parametrize("algo", [MADDPG, RecMADDPG])

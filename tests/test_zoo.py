@@ -36,7 +36,6 @@ FAST_MADDPG = [
 ]
 
 
-
 def test_a_wheel_install_ships_the_hyperparameters(tmp_path):
     # Built and installed outside the repository, the zoo must still find its YAML files (package data).
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,6 +61,7 @@ def test_a_wheel_install_ships_the_hyperparameters(tmp_path):
     ).stdout.split()
     assert out[0].startswith(str(tmp_path / "site"))
     assert out[1] == "256"
+
 
 def zoo(tmp_path, *args: str) -> int:
     return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
