@@ -220,7 +220,14 @@ def test_ctrl_c_writes_a_checkpoint_and_the_run_continues(tmp_path):
         "0",
         *FAST_MADDPG,
     ]
-    proc = subprocess.Popen(_cli(tmp_path, *args), stderr=subprocess.PIPE, text=True)
+    # A shell starts background jobs (CI in the background too) with SIGINT ignored, and Python then keeps ignoring
+    # it: give the child the default disposition so that it gets KeyboardInterrupt as under a terminal.
+    proc = subprocess.Popen(
+        _cli(tmp_path, *args),
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     run = tmp_path / "logs" / "maddpg" / "stopped"
     deadline = time.time() + 120
     while not (run / "monitor.csv").exists() and time.time() < deadline:
