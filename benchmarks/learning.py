@@ -16,11 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
+
+from machine_info import machine_line
 
 from sb3_marl.common.observation_model import validate_noise
 
@@ -103,7 +104,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         agent_models=args["agent_models"],
         other_obs_sigma=args.get("other_obs_sigma", 0.0),
         other_act_tau=args.get("other_act_tau"),
-        machine=machine(),
+        machine=machine_line(),
     )
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
     while model.num_timesteps < total:
@@ -139,22 +140,6 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         if os.path.exists(path):
             os.remove(path)
     return result
-
-
-def machine() -> str:
-    """CPU model, cores, OS, Python and torch: speeds differ several-fold between machines."""
-    import torch as th
-
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} cores, {platform.platform()}, Python {platform.python_version()}, "
-        f"torch {th.__version__}"
-    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(run_seed, jobs))
     rows = []
-    print(f"\nmachine: {machine()}")
+    print(f"\nmachine: {machine_line()}")
     print(
         f"{args.algo} on {args.task}, {args.timesteps} env steps, n_envs={args.n_envs}, "
         f"agent models {'on' if not args.no_agent_models else 'off'}, "
@@ -227,14 +212,17 @@ def main(argv: list[str] | None = None) -> int:
         )
     steps = sorted({e["timesteps"] for r in results for e in r["evaluations"]})
     print("\nsuccess rate vs env steps (columns: seeds)")
-    for t in steps[:: max(1, len(steps) // 15)] + ([steps[-1]] if steps else []):
+    shown = steps[:: max(1, len(steps) // 15)]
+    if steps and shown[-1] != steps[-1]:
+        shown.append(steps[-1])  # always the final evaluation, once
+    for t in shown:
         vals = [
             next((e["success_rate"] for e in r["evaluations"] if e["timesteps"] == t), float("nan")) for r in results
         ]
         print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
     atomic_write_json(
         os.path.join(RESULTS, f"learning_{args.algo}_{args.task}{noise_tag(vars(args))}{args.tag}_summary.json"),
-        {"machine": machine(), "args": vars(args), "runs": rows},
+        {"machine": machine_line(), "args": vars(args), "runs": rows},
     )
     return 0
 

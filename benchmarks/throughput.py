@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -32,6 +31,7 @@ import time
 from typing import Any
 
 import numpy as np
+from machine_info import machine
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -43,25 +43,6 @@ ORIGINALS = ("simple_speaker_listener_v4", "simple_reference_v3", "simple_spread
 COPIES = (1, 16, 256, 1024)
 #: the last commit with one network per agent (ModuleLists), the "naive" update
 NAIVE_REF = "2f48c93"
-
-
-def machine() -> dict[str, Any]:
-    import torch as th
-
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
-    except OSError:
-        pass
-    return {
-        "cpu": cpu or platform.processor(),
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": th.__version__,
-        "numpy": np.__version__,
-    }
 
 
 def save_section(name: str, data: Any) -> None:
