@@ -59,9 +59,12 @@ def noise_tag(args: dict[str, Any]) -> str:
 def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     import torch as th
 
-    th.set_num_threads(args["threads"])
     from sb3_marl import MADDPG
+    from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
+
+    th.set_num_threads(args["threads"])
+    keep_freed_memory()
 
     algo_cls = {"maddpg": MADDPG}
     if args["algo"] == "rec_maddpg":

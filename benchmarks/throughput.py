@@ -128,10 +128,12 @@ def one_run(algo: str, task: str, steps: int, n_envs: int | None, agent_models: 
 
     from sb3_marl import MADDPG, RecMADDPG
     from sb3_marl.common.callbacks import EnvStepEvalCallback
+    from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
     from sb3_marl.zoo.config import default_config_file, task_hyperparams
 
     th.set_num_threads(threads)
+    keep_freed_memory()
     hp = task_hyperparams(default_config_file(algo), task)
     hp.pop("n_timesteps", None)
     policy = hp.pop("policy")
@@ -301,9 +303,11 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     import torch as th
 
     from sb3_marl import RecMADDPG
+    from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.rec_maddpg.policies import StackedRecurrentCritics
 
     th.set_num_threads(args.threads)
+    keep_freed_memory()
     rows = []
     print("| task | floor: LSTM passes (ms) | whole round (ms) | round / floor |")
     print("|---|---:|---:|---:|")

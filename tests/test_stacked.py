@@ -125,6 +125,28 @@ def test_segmented_gumbel_softmax_is_softmax_of_perturbed_logits():
         th.testing.assert_close(s, th.ones_like(s))
 
 
+def test_exp_floor_keeps_softmax_and_log_prob_exact_for_logit_gaps_beyond_it():
+    """Entries more than -EXP_FLOOR below their sub-space's max (a confident policy) are clamped before exp():
+    the probabilities, log-probabilities and entropies still equal torch's own to float precision."""
+    layout = SegmentedSimplex(SPLITS, width=8)
+    logits = _stacked_logits(3)
+    logits[..., 0] = 150.0  # 150 above every other logit of the first sub-space of each member
+    logits[1, ..., 3] = -200.0
+    dims = [sum(s) for s in SPLITS]
+    offsets = np.cumsum([0, *dims])
+    values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01
+    actions = layout.softmax(logits)
+    log_prob = layout.per_member(layout.relaxed_log_prob(logits, values))
+    entropy = layout.per_member(layout.entropy(logits))
+    for g, split in enumerate(SPLITS):
+        member_logits = logits[g, ..., : dims[g]]
+        part = values[..., offsets[g] : offsets[g + 1]]
+        th.testing.assert_close(actions[..., offsets[g] : offsets[g + 1]], softmax_split(member_logits, split))
+        th.testing.assert_close(log_prob[g], relaxed_log_prob_split(member_logits, part, split), rtol=1e-5, atol=1e-3)
+        th.testing.assert_close(entropy[g], categorical_entropy_split(member_logits, split))
+    assert actions[..., 0].min() == 1.0  # the dominant entry takes all the mass
+
+
 def test_entropy_gradient_is_finite_with_padding():
     layout = SegmentedSimplex(SPLITS, width=8)
     logits = _stacked_logits(2).requires_grad_(True)

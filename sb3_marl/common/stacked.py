@@ -19,26 +19,40 @@ from collections.abc import Iterator, Sequence
 import torch as th
 from torch import nn
 
-#: the logit of padding entries: exp() of it is exactly 0 in float32, and unlike -inf it keeps every product
-#: and gradient finite (0 * -inf would be NaN)
+#: the logit of padding entries: its softmax weight is (almost) 0, and unlike -inf it keeps every product and
+#: gradient finite (0 * -inf would be NaN)
 PAD_LOGIT = -1e9
+
+
+#: the smallest argument :func:`_exp` passes to exp(): exp(-80) = 1.8e-35 is still a normal float32
+EXP_FLOOR = -80.0
+
+
+def _exp(z: th.Tensor) -> th.Tensor:
+    """``exp(z)`` with ``z`` clamped at :data:`EXP_FLOOR`, for arguments at most 0 (shifted by their max).
+
+    torch's CPU exp takes a slow path when the result underflows: on the padding (PAD_LOGIT) it measured ~40x
+    slower than on ordinary inputs (14 ms vs 0.37 ms for 0.5M entries, 1 thread). An entry below the floor
+    counts as 1.8e-35 instead of about 0 next to a maximum of 1, which no float32 sum can tell apart.
+    """
+    return z.clamp_min(EXP_FLOOR).exp()
 
 
 def _softmax(z: th.Tensor) -> th.Tensor:
     """Softmax over a short last axis: torch's kernel is ~4x slower than these elementwise ops there (a few
-    entries per sub-space); padding entries get 0."""
-    e = (z - z.amax(-1, keepdim=True)).exp()
+    entries per sub-space); padding entries get (almost) 0."""
+    e = _exp(z - z.amax(-1, keepdim=True))
     return e / e.sum(-1, keepdim=True)
 
 
 def _log_softmax(z: th.Tensor) -> th.Tensor:
     z = z - z.amax(-1, keepdim=True)
-    return z - z.exp().sum(-1, keepdim=True).log()
+    return z - _exp(z).sum(-1, keepdim=True).log()
 
 
 def _logsumexp(z: th.Tensor) -> th.Tensor:
     m = z.amax(-1, keepdim=True)
-    return ((z - m).exp().sum(-1, keepdim=True).log() + m).squeeze(-1)
+    return (_exp(z - m).sum(-1, keepdim=True).log() + m).squeeze(-1)
 
 
 class StackedMLP(nn.Module):
@@ -268,7 +282,7 @@ class SegmentedSimplex:
         body = ((log_pi - (temperature + 1.0) * log_y) * valid).sum(-1)
         const = th.lgamma(k) + (k - 1) * math.log(temperature)
         log_prob = const + body - k * _logsumexp(log_pi - temperature * log_y)
-        entropy = -(log_pi.exp() * log_pi * valid).sum(-1)
+        entropy = -(_exp(log_pi) * log_pi * valid).sum(-1)
         return log_prob, entropy
 
     def relaxed_log_prob(
@@ -280,7 +294,7 @@ class SegmentedSimplex:
     def entropy(self, logits: th.Tensor) -> th.Tensor:
         """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""
         log_p = _log_softmax(self.gather(logits))
-        return -(log_p.exp() * log_p * self.valid).sum(-1)
+        return -(_exp(log_p) * log_p * self.valid).sum(-1)
 
     def per_member(self, per_segment: th.Tensor) -> th.Tensor:
         """Sum a per-segment quantity ``(..., S)`` over each member's sub-spaces -> ``(G, ...)``."""

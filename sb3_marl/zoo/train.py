@@ -26,6 +26,7 @@ from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
 from sb3_marl.common.env_adapter import BACKENDS
 from sb3_marl.common.observation_model import validate_noise
+from sb3_marl.common.utils import keep_freed_memory
 from sb3_marl.envs import known_tasks, make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.config import (
@@ -257,6 +258,7 @@ def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
 
 def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
     th.set_num_threads(args.threads)
+    keep_freed_memory()
     run = resolve_run(args, parser)
     run_dir, task, algo = run["run_dir"], run["task"], run["algo"]
     if run.get("finished"):
