@@ -6,7 +6,8 @@
 Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
 ``benchmarks/results/learning_<algo>_<task><noise><tag>_s<seed>.json`` (``<noise>``: ``_obs<sigma>`` and/or
-``_act<tau>`` when the other agents are observed with noise, thesis §3.1). Rerunning the command resumes unfinished
+``_act<tau>`` when the other agents are observed with noise, thesis §3.1; then ``_compat`` with
+``--thesis-code-compat``). Rerunning the command resumes unfinished
 seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run
 as one batch of envs every ``--eval-freq`` env steps.
 """
@@ -47,12 +48,15 @@ def evaluate(model: Any, task: str, n_episodes: int, seed: int) -> tuple[float, 
 
 
 def noise_tag(args: dict[str, Any]) -> str:
-    """``_obs<sigma>`` / ``_act<tau>`` for runs with noise on the other agents, empty without."""
+    """``_obs<sigma>`` / ``_act<tau>`` for runs with noise on the other agents, then ``_compat`` for the thesis
+    code's semantics; empty for the defaults."""
     tag = ""
     if args.get("other_obs_sigma"):
         tag += f"_obs{args['other_obs_sigma']:g}"
     if args.get("other_act_tau") is not None:
         tag += f"_act{args['other_act_tau']:g}"
+    if args.get("thesis_code_compat"):
+        tag += "_compat"
     return tag
 
 
@@ -87,6 +91,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         use_agent_models=args["agent_models"],
         other_obs_sigma=args.get("other_obs_sigma", 0.0),
         other_act_tau=args.get("other_act_tau"),
+        thesis_code_compat=args.get("thesis_code_compat", False),
         device="cpu",
     )
     if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
@@ -107,6 +112,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         agent_models=args["agent_models"],
         other_obs_sigma=args.get("other_obs_sigma", 0.0),
         other_act_tau=args.get("other_act_tau"),
+        thesis_code_compat=args.get("thesis_code_compat", False),
         machine=machine_line(),
     )
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
@@ -164,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         "--other-act-tau", type=float, default=None, help="Gumbel-Softmax temperature on the others' actions"
     )
     parser.add_argument("--backend", default="auto", choices=["auto", "batched", "mpe2"], help="env simulation")
+    parser.add_argument(
+        "--thesis-code-compat",
+        action="store_true",
+        help="the thesis code's semantics (docs/deviations.md); result names get _compat",
+    )
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -190,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
             backend=args.backend,
             other_obs_sigma=args.other_obs_sigma,
             other_act_tau=args.other_act_tau,
+            thesis_code_compat=args.thesis_code_compat,
         )
         for s in seeds
     ]
@@ -201,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.algo} on {args.task}, {args.timesteps} env steps, n_envs={args.n_envs}, "
         f"agent models {'on' if not args.no_agent_models else 'off'}, "
         f"other_obs_sigma={args.other_obs_sigma:g}, other_act_tau={args.other_act_tau}"
+        + (", thesis_code_compat" if args.thesis_code_compat else "")
     )
     print("| seed | final success | best success | first step >= 0.9 | final return | env steps/s | wall time (s) |")
     print("|---|---|---|---|---|---|---|")
