@@ -172,6 +172,44 @@ def test_agent_model_losses_equal_the_per_pair_loss(task):
         th.testing.assert_close(logits[k, :, : member_logits.shape[-1]], member_logits, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize(
+    "task,compat", [("speaker_listener", False), ("reference", False), ("spread", False), ("spread", True)]
+)
+def test_closed_form_agent_model_gradients_equal_autograd(task, compat):
+    """The agent models' hand-written backward (losses, logits and every weight's gradient) equals autograd on
+    the same batch, padding included (speaker_listener: sub-spaces of 3 and 5; reference: 5 and 10); with
+    thesis_code_compat the untrained models get exactly zero gradient."""
+    model = _model(task, model_entropy_coef=0.1, thesis_code_compat=compat)
+    policy = model.policy
+    pairs = model._model_pairs()
+    trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32)
+    batch = model._sample_model_batch()
+    losses, logits = model._agent_model_losses(batch)
+    policy.model_optimizer.zero_grad()
+    (losses * trained).sum().backward()
+    expected = [p.grad.clone() for p in policy.agent_models.parameters()]
+    closed_losses, closed_logits = model._agent_model_grads(batch, trained)
+    th.testing.assert_close(closed_losses, losses.detach())
+    th.testing.assert_close(closed_logits, logits.detach())
+    for want, param in zip(expected, policy.agent_models.parameters()):
+        th.testing.assert_close(param.grad, want, rtol=1e-5, atol=1e-7)
+        assert want.abs().max() > 1e-4  # the comparison is not between two zero tensors
+    if compat:
+        for k, pair in enumerate(policy.model_pairs):
+            if pair not in pairs:
+                assert all(p.grad[k].abs().max() == 0 for p in policy.agent_models.parameters())
+    first = policy.agent_models.weights[0].grad
+    for g, width in enumerate(policy.agent_models.in_dims):  # padded inputs: no gradient
+        assert first[g, width:].abs().sum() == 0
+
+
+def test_backward_relu_refuses_other_activations():
+    net = StackedMLP(IN_DIMS, OUT_DIMS, ARCH, nn.Tanh)
+    out, inputs = net.forward_keeping_inputs(th.zeros(3, 2, max(IN_DIMS)))
+    with pytest.raises(TypeError, match="needs ReLU activations.*Tanh"):
+        net.backward_relu(inputs, th.ones_like(out))
+
+
 @pytest.mark.parametrize("use_agent_models", [False, True])
 def test_target_actions_equal_the_per_agent_loop(use_agent_models):
     model = _model("spread", use_agent_models=use_agent_models, other_obs_sigma=0.5)

@@ -405,6 +405,24 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         per_member = layout.per_member(log_prob + self.model_entropy_coef * entropy)  # (pairs, B)
         return -per_member.mean(1), logits
 
+    def _agent_model_grads(self, batch: MultiAgentSamples, trained: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`_agent_model_losses` with the gradient of ``sum(trained * losses)`` computed in closed form and
+        stored in the models' ``.grad`` (equal to autograd's; tested). The 20 steps of a round on 64 transitions
+        are bound by autograd's per-operation cost, not by arithmetic (spread, 1 thread: 4.9 -> 2.2 ms a step).
+
+        :param trained: ``(pairs,)`` 1 for the models that learn, 0 for the others
+        :return: as :meth:`_agent_model_losses`
+        """
+        policy = self.policy
+        layout = policy.model_layout.to(batch.obs.device)
+        with th.no_grad():
+            logits, inputs = policy.agent_models.forward_keeping_inputs(policy.model_obs(batch.obs))
+            losses, grad = layout.model_loss_and_grad(
+                logits, policy.model_targets(batch.actions), self.model_entropy_coef, member_weights=trained
+            )
+        policy.agent_models.backward_relu(inputs, grad)
+        return losses, logits
+
     def _train_agent_models(self) -> dict[str, float]:
         """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view, all
         agent models in one batched pass per step."""
@@ -414,11 +432,15 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             return {}
         # Members outside `pairs` (thesis_code_compat) get zero gradients: Adam leaves them untouched.
         trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32, device=self.device)
+        closed_form = policy.all_simplex and isinstance(policy.agent_models.activation, th.nn.ReLU)
         for _ in range(self.model_gradient_steps):
             batch = self._sample_model_batch()
-            losses, logits = self._agent_model_losses(batch)
-            policy.model_optimizer.zero_grad()
-            (losses * trained).sum().backward()
+            if closed_form:
+                losses, logits = self._agent_model_grads(batch, trained)
+            else:
+                losses, logits = self._agent_model_losses(batch)
+                policy.model_optimizer.zero_grad()
+                (losses * trained).sum().backward()
             policy.model_optimizer.step()
         stats: dict[str, float] = {}
         with th.no_grad():  # statistics of the last step
