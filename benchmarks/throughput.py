@@ -219,6 +219,11 @@ import json, sys, time
 import torch as th
 th.set_num_threads(int(sys.argv[1]))
 from sb3_marl import MADDPG, RecMADDPG
+try:
+    from sb3_marl.common.utils import keep_freed_memory
+    keep_freed_memory()
+except ImportError:  # code from before it existed
+    pass
 rows = []
 for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
     for task in sys.argv[2].split(","):
