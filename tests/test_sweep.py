@@ -124,6 +124,8 @@ def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys, b
     out_dir = os.path.join(folder, "report")
     table = open(os.path.join(out_dir, "report.md")).read()
     assert "| none | 0 | maddpg | 2 |" in table and "| obs | 0.4 | rec_maddpg | 1 |" in table
+    one_seed = next(line for line in table.splitlines() if line.startswith("| obs | 0.4 | rec_maddpg | 1 |"))
+    assert one_seed.endswith("| - | - |") and "nan" not in table  # no test with a single seed
     with open(os.path.join(out_dir, "report.csv")) as f:
         cells = list(csv.DictReader(f))
     assert len(cells) == 4 and "p_final_return_vs_rec_maddpg" in cells[0]

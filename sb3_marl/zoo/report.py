@@ -81,6 +81,12 @@ def _fmt(row: dict[str, Any], metric: str) -> str:
     return f"{row[metric]:.3f} [{row[metric + '_ci_low']:.3f}, {row[metric + '_ci_high']:.3f}]"
 
 
+def _fmt_p(p: float) -> str:
+    """A p-value, or "-" where there is none (no other algorithm in the cell, a side with one seed, or two
+    constant samples)."""
+    return "-" if np.isnan(p) else f"{p:.3g}"
+
+
 def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
     columns = sorted({k for row in rows for k in row}, key=lambda k: (k not in ("task", "noise_kind"), k))
     tmp = os.path.join(out_dir, "report.csv.tmp")
@@ -92,7 +98,8 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
     lines = [
         "# Sweep report",
         "",
-        "Mean over seeds, pivotal bootstrap 95% CI (10,000 resamples); p: Welch's t-test.",
+        "Mean over seeds, pivotal bootstrap 95% CI (10,000 resamples); p: Welch's t-test against the other "
+        "algorithm of the cell (-: none, one seed on a side, or both samples constant).",
         "",
     ]
     for task in sorted({r["task"] for r in rows}):
@@ -109,7 +116,7 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
             lines.append(
                 f"| {r['noise_kind']} | {r['noise_level']:g} | {r['algo']} | {r['n_seeds']} | "
                 f"{_fmt(r, 'final_success')} | {_fmt(r, 'final_return')} | {_fmt(r, 'last10_success')} | "
-                f"{p_s:.3g} | {p_r:.3g} |"
+                f"{_fmt_p(p_s)} | {_fmt_p(p_r)} |"
             )
         lines.append("")
     tmp = os.path.join(out_dir, "report.md.tmp")
