@@ -15,7 +15,8 @@
    with backprop-through-time, the target critic's pass, the updated critic's pass for the actor loss), against
    a whole update round.
 
-Results go to benchmarks/results/throughput.json (each section replaced when it is rerun).
+Results go to benchmarks/results/throughput.json, or the file ``--results`` names (one file per machine: each
+section is replaced when it is rerun, and the file records the machine of its last section).
 """
 
 from __future__ import annotations
@@ -45,18 +46,18 @@ COPIES = (1, 16, 256, 1024)
 NAIVE_REF = "2f48c93"
 
 
-def save_section(name: str, data: Any) -> None:
-    os.makedirs(RESULTS, exist_ok=True)
+def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     results = {}
-    if os.path.exists(RESULT_FILE):
-        with open(RESULT_FILE) as f:
+    if os.path.exists(path):
+        with open(path) as f:
             results = json.load(f)
     results[name] = data
     results["machine"] = machine()
-    tmp = RESULT_FILE + ".tmp"
+    tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(results, f, indent=1)
-    os.replace(tmp, RESULT_FILE)
+    os.replace(tmp, path)
 
 
 # -- 1. env steps/s -------------------------------------------------------------------------------------------
@@ -360,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agent-models", default="off,on", help="agent models in the timed runs (off, on)")
     parser.add_argument("--repeats", type=int, default=10, help="update rounds per timing")
     parser.add_argument("--naive-ref", default=NAIVE_REF, help="git commit of the naive (per-agent) networks")
+    parser.add_argument("--results", default=RESULT_FILE, help="JSON file the sections are written to")
     # internal: one timed run in this process
     parser.add_argument("--algo", default="maddpg")
     parser.add_argument("--task", default="spread")
@@ -374,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, fn in sections.items():
         if args.what in ("all", name):
             print(f"\n## {name}")
-            save_section(name, fn(args))
+            save_section(name, fn(args), args.results)
     return 0
 
 
