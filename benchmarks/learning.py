@@ -7,7 +7,7 @@ Each seed runs in its own process (``--workers``), checkpoints the model and its
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
 ``benchmarks/results/learning_<algo>_<task><noise><tag>_s<seed>.json`` (``<noise>``: ``_obs<sigma>`` and/or
 ``_act<tau>`` when the other agents are observed with noise, thesis §3.1; then ``_compat`` with
-``--thesis-code-compat``). Rerunning the command resumes unfinished
+``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``). Rerunning the command resumes unfinished
 seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run
 as one batch of envs every ``--eval-freq`` env steps.
 """
@@ -57,7 +57,21 @@ def noise_tag(args: dict[str, Any]) -> str:
         tag += f"_act{args['other_act_tau']:g}"
     if args.get("thesis_code_compat"):
         tag += "_compat"
+    if args.get("whole_vector_action_noise"):
+        tag += "_wholevec"
     return tag
+
+
+def use_whole_vector_action_noise(model: Any) -> None:
+    """Diagnosis only: the thesis code's action noise (each other agent's whole action vector resampled as one
+    simplex) with every other choice of the thesis text (docs/deviations.md). Set on a fresh model, before it
+    stores anything; a resumed model keeps it through its pickled replay buffer."""
+    from sb3_marl.common.observation_model import OtherAgentsObservationModel
+
+    model.observation_model = OtherAgentsObservationModel(
+        model.agent_spec, model.other_obs_sigma, model.other_act_tau, per_subspace=False
+    )
+    model.replay_buffer = model._make_replay_buffer()
 
 
 def run_seed(args: dict[str, Any]) -> dict[str, Any]:
@@ -102,6 +116,8 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         result["evaluations"] = [e for e in result["evaluations"] if e["timesteps"] <= done_steps]
     else:
         model = cls("MlpPolicy" if args["algo"] == "maddpg" else "MlpLstm", env, **kwargs)
+        if args.get("whole_vector_action_noise"):
+            use_whole_vector_action_noise(model)
         done_steps = 0
         result = {"evaluations": [], "wall_time": 0.0}
     result.update(
@@ -113,6 +129,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         other_obs_sigma=args.get("other_obs_sigma", 0.0),
         other_act_tau=args.get("other_act_tau"),
         thesis_code_compat=args.get("thesis_code_compat", False),
+        whole_vector_action_noise=args.get("whole_vector_action_noise", False),
         machine=machine_line(),
     )
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
@@ -175,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="the thesis code's semantics (docs/deviations.md); result names get _compat",
     )
+    parser.add_argument(
+        "--whole-vector-action-noise",
+        action="store_true",
+        help="diagnosis: only the thesis code's action noise (one simplex per agent); result names get _wholevec",
+    )
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -184,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         validate_noise(args.other_obs_sigma, args.other_act_tau)
     except ValueError as err:
         parser.error(str(err))
+    if args.whole_vector_action_noise and (args.other_act_tau is None or args.thesis_code_compat):
+        parser.error("--whole-vector-action-noise needs --other-act-tau and is already part of --thesis-code-compat")
     os.makedirs(RESULTS, exist_ok=True)
     jobs = [
         dict(
@@ -202,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             other_obs_sigma=args.other_obs_sigma,
             other_act_tau=args.other_act_tau,
             thesis_code_compat=args.thesis_code_compat,
+            whole_vector_action_noise=args.whole_vector_action_noise,
         )
         for s in seeds
     ]
@@ -214,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         f"agent models {'on' if not args.no_agent_models else 'off'}, "
         f"other_obs_sigma={args.other_obs_sigma:g}, other_act_tau={args.other_act_tau}"
         + (", thesis_code_compat" if args.thesis_code_compat else "")
+        + (", whole-vector action noise" if args.whole_vector_action_noise else "")
     )
     print("| seed | final success | best success | first step >= 0.9 | final return | env steps/s | wall time (s) |")
     print("|---|---|---|---|---|---|---|")
