@@ -7,9 +7,9 @@ Each seed runs in its own process (``--workers``), checkpoints the model and its
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
 ``benchmarks/results/learning_<algo>_<task><noise><tag>_s<seed>.json`` (``<noise>``: ``_obs<sigma>`` and/or
 ``_act<tau>`` when the other agents are observed with noise, thesis §3.1; then ``_compat`` with
-``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``). Rerunning the command resumes unfinished
-seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic episodes run
-as one batch of envs every ``--eval-freq`` env steps.
+``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``). Rerunning the command resumes
+unfinished seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic
+episodes run as one batch of envs every ``--eval-freq`` env steps.
 """
 
 from __future__ import annotations
