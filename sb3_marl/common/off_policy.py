@@ -409,7 +409,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         """:meth:`_agent_model_losses` with the gradient of ``sum(trained * losses)`` computed in closed form and
         stored in the models' ``.grad`` (equal to autograd's; tested). The 20 steps of a round on 64 transitions
         are bound by autograd's per-operation cost, not by arithmetic (forward and backward on spread, 1 thread:
-        4.8-6.2 ms with autograd, 3.1-4.1 ms this way).
+        4.8-6.2 ms with autograd, 3.1-4.3 ms this way).
 
         :param trained: ``(pairs,)`` 1 for the models that learn, 0 for the others
         :return: as :meth:`_agent_model_losses`
