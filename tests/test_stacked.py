@@ -92,12 +92,13 @@ def _stacked_logits(seed: int = 0) -> th.Tensor:
     return th.randn(3, 4, 7, 8) * 3
 
 
-def test_segmented_softmax_log_prob_and_entropy_equal_the_per_agent_functions():
-    layout = SegmentedSimplex(SPLITS, width=8)
-    logits = _stacked_logits()
+def _assert_layout_equals_per_member_functions(
+    layout: SegmentedSimplex, logits: th.Tensor, log_prob_atol: float
+) -> th.Tensor:
+    """The layout's softmax, Gumbel-Softmax log density (at random positive points) and entropy equal the
+    one-member functions of distributions.py for every member of SPLITS; returns the softmax actions."""
     dims = [sum(s) for s in SPLITS]
     actions = layout.softmax(logits)
-    assert actions.shape == (4, 7, sum(dims))
     values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01  # any positive points
     offsets = np.cumsum([0, *dims])
     log_prob = layout.per_member(layout.relaxed_log_prob(logits, values, temperature=1.0))
@@ -106,8 +107,17 @@ def test_segmented_softmax_log_prob_and_entropy_equal_the_per_agent_functions():
         member_logits = logits[g, ..., : dims[g]]
         part = values[..., offsets[g] : offsets[g + 1]]
         th.testing.assert_close(actions[..., offsets[g] : offsets[g + 1]], softmax_split(member_logits, split))
-        th.testing.assert_close(log_prob[g], relaxed_log_prob_split(member_logits, part, split), rtol=1e-5, atol=1e-4)
+        expected = relaxed_log_prob_split(member_logits, part, split)
+        th.testing.assert_close(log_prob[g], expected, rtol=1e-5, atol=log_prob_atol)
         th.testing.assert_close(entropy[g], categorical_entropy_split(member_logits, split))
+    return actions
+
+
+def test_segmented_softmax_log_prob_and_entropy_equal_the_per_agent_functions():
+    layout = SegmentedSimplex(SPLITS, width=8)
+    logits = _stacked_logits()
+    actions = _assert_layout_equals_per_member_functions(layout, logits, log_prob_atol=1e-4)
+    assert actions.shape == (4, 7, sum(sum(s) for s in SPLITS))
 
 
 def test_segmented_gumbel_softmax_is_softmax_of_perturbed_logits():
@@ -132,18 +142,7 @@ def test_exp_floor_keeps_softmax_and_log_prob_exact_for_logit_gaps_beyond_it():
     logits = _stacked_logits(3)
     logits[..., 0] = 150.0  # 150 above every other logit of the first sub-space of each member
     logits[1, ..., 3] = -200.0
-    dims = [sum(s) for s in SPLITS]
-    offsets = np.cumsum([0, *dims])
-    values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01
-    actions = layout.softmax(logits)
-    log_prob = layout.per_member(layout.relaxed_log_prob(logits, values))
-    entropy = layout.per_member(layout.entropy(logits))
-    for g, split in enumerate(SPLITS):
-        member_logits = logits[g, ..., : dims[g]]
-        part = values[..., offsets[g] : offsets[g + 1]]
-        th.testing.assert_close(actions[..., offsets[g] : offsets[g + 1]], softmax_split(member_logits, split))
-        th.testing.assert_close(log_prob[g], relaxed_log_prob_split(member_logits, part, split), rtol=1e-5, atol=1e-3)
-        th.testing.assert_close(entropy[g], categorical_entropy_split(member_logits, split))
+    actions = _assert_layout_equals_per_member_functions(layout, logits, log_prob_atol=1e-3)
     assert actions[..., 0].min() == 1.0  # the dominant entry takes all the mass
 
 
