@@ -8,7 +8,9 @@
    per thesis task and per mpe2 original, under random soft actions.
 2. ``run``: wall time of a whole training run with the thesis settings (``sb3_marl/zoo/hyperparams/<algo>.yml``) on
    spread, evaluation included (50 deterministic episodes every 1000 env steps, as one batch), split into env,
-   inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it).
+   inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it). Each run
+   checkpoints every ``--checkpoint-freq`` env steps; rerunning the same command after an interruption continues
+   it (the times add up over the segments, without the checkpoints' own writing and reading).
 3. ``updates``: ms per update round of all agents, naive (the per-agent networks of commit ``--naive-ref``,
    run from a git worktree) vs batched (this tree), with the thesis settings and agent models.
 4. ``rec-floor``: the Rec-MADDPG floor, the recurrent-critic passes the method needs alone (the critic's pass
@@ -16,7 +18,8 @@
    a whole update round.
 
 Results go to benchmarks/results/throughput.json, or the file ``--results`` names (one file per machine: each
-section is replaced when it is rerun, and the file records the machine of its last section).
+section is replaced when it is rerun, except the timed runs, whose rows replace only those of the same settings;
+the file records the machine of its last section).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -44,6 +48,8 @@ ORIGINALS = ("simple_speaker_listener_v4", "simple_reference_v3", "simple_spread
 COPIES = (1, 16, 256, 1024)
 #: the last commit with one network per agent (ModuleLists), the "naive" update
 NAIVE_REF = "2f48c93"
+#: env steps between the progress lines of a timed run
+PROGRESS_STEPS = 50_000
 
 
 def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
@@ -123,14 +129,37 @@ class Timer:
         return timed
 
 
-def one_run(algo: str, task: str, steps: int, n_envs: int | None, agent_models: bool | None, threads: int) -> dict:
-    """A run with the zoo's thesis settings, timed by parts (called in a fresh process by :func:`bench_run`)."""
+def one_run(
+    algo: str,
+    task: str,
+    steps: int,
+    n_envs: int | None,
+    agent_models: bool | None,
+    threads: int,
+    run_dir: str | None = None,
+    checkpoint_freq: int = 0,
+    stop_after: int | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict | None:
+    """A run with the zoo's thesis settings, timed by parts (called in a fresh process by :func:`bench_run`).
+
+    With ``run_dir`` and ``checkpoint_freq`` it writes a zoo checkpoint (:mod:`sb3_marl.zoo.checkpoint`: model,
+    replay buffer, RNG and env states, the evaluation's state, and the times so far) every ``checkpoint_freq`` env
+    steps, and continues from the newest one in ``run_dir`` when there is one: a run longer than a session
+    is timed in segments that compute what a straight run computes. The times exclude writing and reading the
+    checkpoints (reported apart, ``checkpoint_s``).
+
+    :param stop_after: end after the checkpoint at this env step and return None (an interruption, for tests)
+    :param overrides: settings that replace the YAML's (for tests)
+    :return: the row of the finished run
+    """
     import torch as th
 
     from sb3_marl import MADDPG, RecMADDPG
     from sb3_marl.common.callbacks import EnvStepEvalCallback
     from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
+    from sb3_marl.zoo import checkpoint as ckpt
     from sb3_marl.zoo.config import default_config_file, task_hyperparams
 
     th.set_num_threads(threads)
@@ -142,20 +171,64 @@ def one_run(algo: str, task: str, steps: int, n_envs: int | None, agent_models: 
     hp.pop("n_envs", None)
     if agent_models is not None:
         hp["use_agent_models"] = agent_models
+    hp.update(overrides or {})
     cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
-    env = make_vec_env(task, n_envs=n_envs, seed=0)
+    load_start = time.perf_counter()
+    found = ckpt.latest_checkpoint(run_dir) if run_dir and checkpoint_freq > 0 else None
+    env = make_vec_env(task, n_envs=n_envs, seed=None if found else 0)
     eval_env = make_vec_env(task, n_envs=50)
-    model = cls(policy, env, seed=0, device="cpu", **hp)
-    timer = Timer()
-    env.step_wait = timer.wrap("env", env.step_wait)
-    model.policy.explore = timer.wrap("inference", model.policy.explore)
-    model.replay_buffer.add = timer.wrap("storage", model.replay_buffer.add)
-    model.train = timer.wrap("updates", model.train)
     callback = EnvStepEvalCallback(eval_env, eval_freq=1000, seed=10_000)
-    callback.evaluate = timer.wrap("evaluation", callback.evaluate)
-    start = time.perf_counter()
-    model.learn(steps, callback=callback)
-    wall = time.perf_counter() - start
+    times = {"wall_s": 0.0, "split_s": {}, "checkpoint_s": 0.0, "segments": 0, "peak_rss_mb": 0.0}
+    if found:
+        step, buffer = found
+        model = cls.load(ckpt.model_path(run_dir, step), env=env, device="cpu", force_reset=False)
+        buffer.device = model.device
+        model.replay_buffer = buffer
+        state = ckpt.load_state(run_dir, step)
+        ckpt.set_env_states(env, state["envs"])
+        ckpt.restore_rng(state)
+        callback.set_state(state["eval"])
+        times = state["times"]
+        times["checkpoint_s"] += time.perf_counter() - load_start
+    else:
+        model = cls(policy, env, seed=0, device="cpu", **hp)
+    times["segments"] += 1
+    timer = Timer()
+    timer.seconds = dict(times["split_s"])
+    # timed wrappers as instance attributes; the model and its buffer are saved without them
+    timed = [
+        (env, "step_wait", "env"),
+        (model.policy, "explore", "inference"),
+        (model.replay_buffer, "add", "storage"),
+        (model, "train", "updates"),
+        (callback, "evaluate", "evaluation"),
+    ]
+    for obj, method, part in timed:
+        setattr(obj, method, timer.wrap(part, getattr(obj, method)))
+    while model.num_timesteps < steps:
+        # chunks of PROGRESS_STEPS for a progress line; they end at the same env steps in a resumed run
+        chunk = min(PROGRESS_STEPS, checkpoint_freq) if checkpoint_freq > 0 else PROGRESS_STEPS
+        target = min(steps, (model.num_timesteps // chunk + 1) * chunk)
+        before = model.num_timesteps
+        start = time.perf_counter()
+        model.learn(target - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+        times["wall_s"] += time.perf_counter() - start
+        times["split_s"] = dict(timer.seconds)
+        times["peak_rss_mb"] = max(times["peak_rss_mb"], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        progress = f"[{algo} {task}] {model.num_timesteps:,} env steps, {times['wall_s']:.0f} s"
+        print(progress, file=sys.stderr, flush=True)
+        crossed = checkpoint_freq > 0 and model.num_timesteps // checkpoint_freq > before // checkpoint_freq
+        if crossed and run_dir and model.num_timesteps < steps:
+            start = time.perf_counter()
+            wrappers = [(obj, method, obj.__dict__.pop(method)) for obj, method, _ in timed]
+            os.makedirs(run_dir, exist_ok=True)
+            ckpt.save_checkpoint(model, run_dir, {"eval": callback.get_state(), "times": times})
+            for obj, method, wrapper in wrappers:
+                setattr(obj, method, wrapper)
+            times["checkpoint_s"] += time.perf_counter() - start
+            if stop_after is not None and model.num_timesteps >= stop_after:
+                return None
+    wall = times["wall_s"]
     split = {k: round(v, 2) for k, v in timer.seconds.items()}
     split["other"] = round(wall - sum(timer.seconds.values()), 2)
     return {
@@ -163,52 +236,65 @@ def one_run(algo: str, task: str, steps: int, n_envs: int | None, agent_models: 
         "task": task,
         "steps": steps,
         "n_envs": n_envs,
-        "agent_models": bool(hp.get("use_agent_models")),
+        "agent_models": bool(model.use_agent_models),
         "threads": threads,
         "wall_s": round(wall, 2),
         "split_s": split,
         "update_rounds": int(model._n_updates),
-        "final_success": float(callback.last_success_rate) if hasattr(callback, "last_success_rate") else None,
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "final_success": float(callback.last_success_rate),
+        "evaluations": len(callback.evaluations_timesteps),
+        "peak_rss_mb": round(times["peak_rss_mb"], 1),
+        "segments": times["segments"],
+        "checkpoint_s": round(times["checkpoint_s"], 2),
     }
 
 
+def run_dir_of(args: argparse.Namespace, algo: str, models: str) -> str:
+    """The checkpoint folder of one timed run: its settings name it, so only the same command resumes it."""
+    envs = args.n_envs or "yml"
+    name = f"{algo}_models-{models}_{args.threads}threads_{envs}envs_{args.steps}steps"
+    return os.path.join(args.checkpoint_dir, name)
+
+
+def row_key(row: dict[str, Any]) -> tuple:
+    return row["algo"], row["agent_models"], row["n_envs"], row["threads"], row["steps"]
+
+
 def bench_run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The timed runs, each in a fresh process (its peak RSS is its own), resumed from its checkpoint folder when
+    an earlier call was interrupted. Its rows replace the rows of the same settings in the results file; rows of
+    other settings stay."""
     rows = []
+    if os.path.exists(args.results):
+        with open(args.results) as f:
+            rows = json.load(f).get("run", [])
     print(
         "| algo | agent models | n_envs | threads | steps | wall (s) | env | inference | storage | updates | "
-        "evaluation | other | peak RSS (MB) |"
+        "evaluation | other | peak RSS (MB) | segments |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for algo, models in [(a, m) for a in args.algos.split(",") for m in args.agent_models.split(",")]:
-        cmd = [
-            sys.executable,
-            os.path.abspath(__file__),
-            "_run",
-            "--algo",
-            algo,
-            "--task",
-            "spread",
-            "--steps",
-            str(args.steps),
-            "--threads",
-            str(args.threads),
-            "--models",
-            models,
-        ]
+        run_dir = run_dir_of(args, algo, models)
+        cmd = [sys.executable, os.path.abspath(__file__), "_run", "--algo", algo, "--task", "spread"]
+        cmd += ["--steps", str(args.steps), "--threads", str(args.threads), "--models", models]
+        cmd += ["--checkpoint-dir", run_dir, "--checkpoint-freq", str(args.checkpoint_freq)]
         if args.n_envs:
             cmd += ["--n-envs", str(args.n_envs)]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if os.path.exists(os.path.join(run_dir, "replay_buffer.pkl")):
+            print(f"(resuming the run in {run_dir})", file=sys.stderr, flush=True)
+        # progress goes to stderr, shown as it comes; the row is the last line of stdout
+        out = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
         if out.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
+            raise RuntimeError(f"{' '.join(cmd)} failed with exit code {out.returncode} (its output is above)")
         row = json.loads(out.stdout.strip().splitlines()[-1])
-        rows.append(row)
+        rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
+        shutil.rmtree(run_dir, ignore_errors=True)  # the buffer of a finished run is of no further use
         s = row["split_s"]
         print(
             f"| {algo} | {'on' if row['agent_models'] else 'off'} | {row['n_envs']} | {row['threads']} | "
             f"{row['steps']:,} | {row['wall_s']:.0f} | {s.get('env', 0):.0f} | {s.get('inference', 0):.0f} | "
             f"{s.get('storage', 0):.0f} | {s.get('updates', 0):.0f} | {s.get('evaluation', 0):.0f} | "
-            f"{s['other']:.0f} | {row['peak_rss_mb']:.0f} |",
+            f"{s['other']:.0f} | {row['peak_rss_mb']:.0f} | {row.get('segments', 1)} |",
             flush=True,
         )
     return rows
@@ -362,13 +448,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=10, help="update rounds per timing")
     parser.add_argument("--naive-ref", default=NAIVE_REF, help="git commit of the naive (per-agent) networks")
     parser.add_argument("--results", default=RESULT_FILE, help="JSON file the sections are written to")
+    parser.add_argument(
+        "--checkpoint-dir",
+        default=os.path.join(RESULTS, "run_checkpoints"),
+        help="folder of the timed runs' checkpoints (rerunning the same command resumes an interrupted run)",
+    )
+    parser.add_argument(
+        "--checkpoint-freq", type=int, default=250_000, help="env steps between checkpoints of a timed run (0: none)"
+    )
     # internal: one timed run in this process
     parser.add_argument("--algo", default="maddpg")
     parser.add_argument("--task", default="spread")
     parser.add_argument("--models", default="on")
     args = parser.parse_args(argv)
     if args.what == "_run":
-        row = one_run(args.algo, args.task, args.steps, args.n_envs, args.models == "on", args.threads)
+        row = one_run(
+            args.algo,
+            args.task,
+            args.steps,
+            args.n_envs,
+            args.models == "on",
+            args.threads,
+            run_dir=args.checkpoint_dir,
+            checkpoint_freq=args.checkpoint_freq,
+        )
         print(json.dumps(row))
         return 0
     print(f"machine: {machine()}")

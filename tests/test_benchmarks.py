@@ -1,0 +1,51 @@
+"""The timed runs of benchmarks/throughput.py: an interrupted run resumes from its checkpoint and computes what a
+straight run computes."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+import throughput  # noqa: E402
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg"])
+def test_timed_run_resumes_to_the_straight_run(tmp_path, algo):
+    # 3,000 env steps on spread with the thesis settings, but updates from step 1,000 on (every 100 env steps) and
+    # smaller batches; an evaluation every 1,000 steps. Interrupted after the checkpoint at 2,000.
+    small = {"learning_starts": 1000, "batch_size": 64 if algo == "maddpg" else 8}
+    kwargs = dict(algo=algo, task="spread", steps=3000, n_envs=4, agent_models=True, threads=1, overrides=small)
+    straight = throughput.one_run(**kwargs)
+    run_dir = str(tmp_path / "run")
+    assert throughput.one_run(**kwargs, run_dir=run_dir, checkpoint_freq=1000, stop_after=2000) is None
+    assert os.path.exists(os.path.join(run_dir, "replay_buffer.pkl"))
+    resumed = throughput.one_run(**kwargs, run_dir=run_dir, checkpoint_freq=1000)
+    assert resumed["segments"] == 2 and straight["segments"] == 1
+    assert resumed["evaluations"] == straight["evaluations"] == 3
+    assert resumed["update_rounds"] == straight["update_rounds"] == 21  # at env steps 1,000, 1,100, ..., 3,000
+    assert resumed["final_success"] == straight["final_success"]
+    assert resumed["wall_s"] > 0 and resumed["checkpoint_s"] > 0 and straight["checkpoint_s"] == 0
+    # every part of the split was timed in both segments' sum
+    assert set(resumed["split_s"]) == set(straight["split_s"]) >= {"env", "inference", "storage", "evaluation"}
+
+
+def test_timed_run_rows_replace_only_their_own_settings(tmp_path):
+    results = tmp_path / "results.json"
+    other = {"algo": "rec_maddpg", "agent_models": True, "n_envs": 32, "threads": 2, "steps": 1_500_000, "wall_s": 1}
+    same_before = {"algo": "maddpg", "agent_models": False, "n_envs": 4, "threads": 1, "steps": 2000, "wall_s": -1}
+    results.write_text(json.dumps({"run": [other, same_before], "env": {"rows": []}}))
+    checkpoints = tmp_path / "checkpoints"
+    argv = ["run", "--algos", "maddpg", "--agent-models", "off", "--steps", "2000", "--n-envs", "4"]
+    argv += ["--results", str(results), "--checkpoint-dir", str(checkpoints), "--checkpoint-freq", "1000"]
+    assert throughput.main(argv) == 0
+    written = json.loads(results.read_text())
+    assert written["env"] == {"rows": []}  # other sections stay
+    rows = written["run"]
+    assert rows[0] == other and len(rows) == 2
+    assert throughput.row_key(rows[1]) == throughput.row_key(same_before) and rows[1]["wall_s"] > 0
+    assert rows[1]["evaluations"] == 2 and rows[1]["update_rounds"] == 0  # learning starts at 1024 x 25 steps
+    assert not os.listdir(checkpoints)  # the finished run's checkpoint folder is removed
