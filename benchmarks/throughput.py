@@ -180,13 +180,7 @@ def one_run(
     callback = EnvStepEvalCallback(eval_env, eval_freq=1000, seed=10_000)
     times = {"wall_s": 0.0, "split_s": {}, "checkpoint_s": 0.0, "segments": 0, "peak_rss_mb": 0.0}
     if found:
-        step, buffer = found
-        model = cls.load(ckpt.model_path(run_dir, step), env=env, device="cpu", force_reset=False)
-        buffer.device = model.device
-        model.replay_buffer = buffer
-        state = ckpt.load_state(run_dir, step)
-        ckpt.set_env_states(env, state["envs"])
-        ckpt.restore_rng(state)
+        model, state = ckpt.load_checkpoint(cls, run_dir, *found, env, "cpu")
         callback.set_state(state["eval"])
         times = state["times"]
         times["checkpoint_s"] += time.perf_counter() - load_start
@@ -205,9 +199,9 @@ def one_run(
     ]
     for obj, method, part in timed:
         setattr(obj, method, timer.wrap(part, getattr(obj, method)))
+    # chunks of PROGRESS_STEPS for a progress line; they end at the same env steps in a resumed run
+    chunk = min(PROGRESS_STEPS, checkpoint_freq) if checkpoint_freq > 0 else PROGRESS_STEPS
     while model.num_timesteps < steps:
-        # chunks of PROGRESS_STEPS for a progress line; they end at the same env steps in a resumed run
-        chunk = min(PROGRESS_STEPS, checkpoint_freq) if checkpoint_freq > 0 else PROGRESS_STEPS
         target = min(steps, (model.num_timesteps // chunk + 1) * chunk)
         before = model.num_timesteps
         start = time.perf_counter()

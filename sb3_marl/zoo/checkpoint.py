@@ -120,6 +120,25 @@ def load_state(run_dir: str, step: int) -> dict[str, Any]:
         return pickle.load(f)
 
 
+def load_checkpoint(cls: type, run_dir: str, step: int, buffer: Any, env: Any, device: str) -> tuple[Any, dict]:
+    """The model of the checkpoint at ``step`` on ``env``, with its replay ``buffer``, the global RNG states and,
+    when the checkpoint was exact, the envs' states (otherwise the model starts new episodes).
+
+    :return: the model and the checkpoint's state (with the ``extra`` entries it was saved with)
+    """
+    # force_reset=False keeps the observation the envs are at (their states are restored below)
+    model = cls.load(model_path(run_dir, step), env=env, device=device, force_reset=False)
+    buffer.device = model.device
+    model.replay_buffer = buffer
+    state = load_state(run_dir, step)
+    if state["exact"] and state["envs"] is not None:
+        set_env_states(env, state["envs"])
+    else:
+        model._last_obs = None  # start new episodes (the envs were interrupted mid-step)
+    restore_rng(state)
+    return model, state
+
+
 def restore_rng(state: dict[str, Any]) -> None:
     th.set_rng_state(state["torch_rng"])
     np.random.set_state(state["numpy_rng"])  # noqa: NPY002

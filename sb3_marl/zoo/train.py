@@ -287,18 +287,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     state = None
     if found:
         step, buffer = found
-        # force_reset=False keeps the observation the envs are at (their states are restored below)
-        model = ALGO_CLASSES[algo].load(
-            ckpt.model_path(run_dir, step), env=env, device=run["device"], force_reset=False
-        )
-        buffer.device = model.device
-        model.replay_buffer = buffer
-        state = ckpt.load_state(run_dir, step)
-        if state["exact"] and state["envs"] is not None:
-            ckpt.set_env_states(env, state["envs"])
-        else:
-            model._last_obs = None  # start new episodes (the envs were interrupted mid-step)
-        ckpt.restore_rng(state)
+        model, state = ckpt.load_checkpoint(ALGO_CLASSES[algo], run_dir, step, buffer, env, run["device"])
     else:
         model = build_model(run, env, verbose=0)
         # A trained agent (-i) trains n_timesteps more, as in rl_zoo3.
