@@ -36,6 +36,7 @@ from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, get_max_e
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
 from sb3_marl.common.policies import CRITIC_INPUTS, MultiAgentPolicy
 from sb3_marl.common.stacked import StackedMLP
+from sb3_marl.common.utils import flush_denormals
 
 SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
 
@@ -224,6 +225,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
+        flush_denormals()  # saturated LSTM gates and Adam statistics: up to 1.6x slower rounds without it
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.observation_model = OtherAgentsObservationModel(

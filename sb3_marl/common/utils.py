@@ -5,6 +5,9 @@ from __future__ import annotations
 import ctypes
 import platform
 import sys
+import warnings
+
+import torch as th
 
 #: mallopt parameters (glibc's malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -37,3 +40,46 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
     return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))) and bool(
         libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold))
     )
+
+
+_warned_about_workers = False
+
+
+def _denormal_probe() -> th.Tensor:
+    """Denormals doubled by every torch thread: 0 where a thread flushes them, 2x their value where it does not.
+
+    An elementwise op on more elements than torch's grain size (32768) per thread runs on all of them. The
+    denormals are made from their bits: converting the float 1e-39 would already be flushed in this thread.
+    """
+    bits = th.full(((1 << 16) * max(th.get_num_threads(), 1),), 1 << 20, dtype=th.int32)  # 1.47e-39
+    return bits.view(th.float32) * 2
+
+
+def flush_denormals() -> bool:
+    """Make torch flush denormal floats to zero (FTZ/DAZ, ``torch.set_flush_denormal``), in this thread and, when
+    they start after this call, in torch's intra-op worker threads (new threads inherit the setting).
+
+    Training drives the LSTM gates and the Adam statistics into saturation, and the float32 operations that then
+    produce or read denormals (below 1.2e-38) take a slow path. On spread (2-core Intel Xeon VM, two threads) a
+    Rec-MADDPG update round of the model trained to 500k env steps took 859 ms against 530 ms for a new model;
+    with this call both took 565 ms. Flushed values differ from the exact ones by less than 1.2e-38.
+
+    The algorithms call this when they set up their model. It changes the float mode of the whole process. When
+    torch's worker threads started before it (a large torch operation ran first), they keep denormals and a
+    warning says so: call this, or create the model, before other torch work.
+
+    :return: whether this thread and the worker threads flush denormals (False where the CPU cannot)
+    """
+    global _warned_about_workers
+    if not th.set_flush_denormal(True):
+        return False
+    flushed = bool(_denormal_probe().eq(0).all())
+    if not flushed and not _warned_about_workers:
+        _warned_about_workers = True
+        warnings.warn(
+            "torch's worker threads started before sb3_marl set them to flush denormal floats, so updates late in "
+            "training can run up to 1.6x slower: create the model (or call "
+            "sb3_marl.common.utils.flush_denormals()) before other large torch operations",
+            stacklevel=2,
+        )
+    return flushed
