@@ -1,7 +1,7 @@
 """Speed of the batched paths against the reference paths, in one run so that the ratios hold (issue 7).
 
     python benchmarks/throughput.py all [--threads 1] [--steps 1500000]
-    python benchmarks/throughput.py env | run | updates | rec-floor
+    python benchmarks/throughput.py env | run | updates | rec-floor | denormals
 
 1. ``env``: env steps/s of one mpe2 env (``make_vec_env(backend="mpe2")``: our adapter around the thesis task on
    mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
@@ -16,6 +16,9 @@
 4. ``rec-floor``: the Rec-MADDPG floor, the recurrent-critic passes the method needs alone (the critic's pass
    with backprop-through-time, the target critic's pass, the updated critic's pass for the actor loss), against
    a whole update round.
+5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
+   ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
+   ``all``: it needs a checkpoint).
 
 Results go to benchmarks/results/throughput.json, or the file ``--results`` names (one file per machine: each
 section is replaced when it is rerun, except the timed runs, whose rows replace only those of the same settings;
@@ -129,6 +132,22 @@ class Timer:
         return timed
 
 
+def thesis_settings(
+    algo: str, task: str, n_envs: int | None = None, agent_models: bool | None = None
+) -> tuple[str, int, dict[str, Any]]:
+    """The zoo's YAML settings of ``algo`` on ``task``: the policy, the number of env copies (``n_envs`` when
+    given) and the constructor arguments (``use_agent_models`` replaced when ``agent_models`` is given)."""
+    from sb3_marl.zoo.config import default_config_file, task_hyperparams
+
+    hp = task_hyperparams(default_config_file(algo), task)
+    hp.pop("n_timesteps", None)
+    policy = hp.pop("policy")
+    yaml_envs = int(hp.pop("n_envs", 1))
+    if agent_models is not None:
+        hp["use_agent_models"] = agent_models
+    return policy, yaml_envs if n_envs is None else n_envs, hp
+
+
 def one_run(
     algo: str,
     task: str,
@@ -160,17 +179,10 @@ def one_run(
     from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
     from sb3_marl.zoo import checkpoint as ckpt
-    from sb3_marl.zoo.config import default_config_file, task_hyperparams
 
     th.set_num_threads(threads)
     keep_freed_memory()
-    hp = task_hyperparams(default_config_file(algo), task)
-    hp.pop("n_timesteps", None)
-    policy = hp.pop("policy")
-    n_envs = int(hp.pop("n_envs", 1)) if n_envs is None else n_envs
-    hp.pop("n_envs", None)
-    if agent_models is not None:
-        hp["use_agent_models"] = agent_models
+    policy, n_envs, hp = thesis_settings(algo, task, n_envs, agent_models)
     hp.update(overrides or {})
     cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
     load_start = time.perf_counter()
@@ -430,9 +442,78 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     return {"threads": args.threads, "repeats": args.repeats, "batch_episodes": 256, "rows": rows}
 
 
+# -- 5. denormal floats: a trained model against a new one, with and without flushing them --------------------
+DENORMALS_SNIPPET = r"""
+import json, sys, time
+import torch as th
+threads, algo, task, trained_dir, repeats, flush = sys.argv[1:7]
+th.set_num_threads(int(threads))  # before any torch work: the worker threads inherit the float mode
+import sb3_marl.common.off_policy as off_policy
+if flush == "keep":
+    off_policy.flush_denormals = lambda: False  # the algorithms' setting, left out
+from stable_baselines3.common.logger import configure
+from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.common.utils import keep_freed_memory
+from sb3_marl.envs import make_vec_env
+from sb3_marl.zoo import checkpoint as ckpt
+from throughput import thesis_settings
+keep_freed_memory()
+cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
+policy, n_envs, hp = thesis_settings(algo, task)
+found = ckpt.latest_checkpoint(trained_dir)
+trained, _ = ckpt.load_checkpoint(cls, trained_dir, *found, make_vec_env(task, n_envs=n_envs), "cpu")
+trained.set_logger(configure(None, [""]))
+new = cls(policy, make_vec_env(task, n_envs=n_envs), seed=0, device="cpu", **hp)
+new.learn(new.learning_starts)
+times = {"trained": [], "new": []}
+for model in (trained, new):
+    model.train(1, model.batch_size)  # warm-up
+for _ in range(int(repeats)):
+    for name, model in (("trained", trained), ("new", new)):
+        start = time.perf_counter()
+        for _ in range(3):
+            model.train(1, model.batch_size)
+        times[name].append((time.perf_counter() - start) / 3 * 1000)
+from sb3_marl.common.utils import _denormal_probe
+flushes = bool(_denormal_probe().eq(0).all())  # in every torch thread
+print(json.dumps({"checkpoint_steps": found[0], "flushes": flushes, "round_ms": times}))
+"""
+
+
+def bench_denormals(args: argparse.Namespace) -> dict[str, Any]:
+    """Update rounds of the model of a checkpoint (``--trained``: a timed run's or the zoo's checkpoint folder)
+    against a new model with the same settings, each process keeping denormal floats or flushing them (the
+    algorithms' default). Medians of ``--repeats`` x 3 rounds, the two models alternated in one process."""
+    from sb3_marl.zoo import checkpoint as ckpt
+
+    if not args.trained or not os.path.isdir(args.trained) or ckpt.latest_checkpoint(args.trained) is None:
+        raise SystemExit(
+            f"denormals needs --trained DIR, a folder holding a checkpoint of a timed run or of the zoo; got "
+            f"{args.trained!r}"
+        )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, HERE]))
+    result: dict[str, Any] = {"algo": args.algo, "task": args.task, "threads": args.threads, "rows": []}
+    print("| model | keep denormals (ms) | flush denormals (ms) |")
+    print("|---|---:|---:|")
+    medians: dict[str, dict[str, float]] = {}
+    for mode in ("keep", "flush"):
+        cmd = [sys.executable, "-c", DENORMALS_SNIPPET, str(args.threads), args.algo, args.task, args.trained]
+        out = subprocess.run(cmd + [str(args.repeats), mode], stdout=subprocess.PIPE, env=env, text=True, check=True)
+        measured = json.loads(out.stdout.strip().splitlines()[-1])
+        result["checkpoint_steps"] = measured["checkpoint_steps"]
+        result[f"{mode}_flushes"] = measured["flushes"]
+        for name, times in measured["round_ms"].items():
+            medians.setdefault(name, {})[mode] = float(np.median(times))
+            result["rows"].append({"model": name, "mode": mode, "round_ms": times})
+    for name, by_mode in medians.items():
+        label = f"trained ({result['checkpoint_steps']:,} env steps)" if name == "trained" else "new"
+        print(f"| {label} | {by_mode['keep']:.0f} | {by_mode['flush']:.0f} |", flush=True)
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["all", "env", "run", "updates", "rec-floor", "_run"])
+    parser.add_argument("what", choices=["all", "env", "run", "updates", "rec-floor", "denormals", "_run"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds per env measurement")
     parser.add_argument("--steps", type=int, default=1_500_000, help="env steps of each timed run")
@@ -450,7 +531,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--checkpoint-freq", type=int, default=250_000, help="env steps between checkpoints of a timed run (0: none)"
     )
-    # internal: one timed run in this process
+    parser.add_argument("--trained", default=None, help="denormals: checkpoint folder of the trained model")
+    # internal: one timed run in this process (--algo and --task also name the denormals section's model)
     parser.add_argument("--algo", default="maddpg")
     parser.add_argument("--task", default="spread")
     parser.add_argument("--models", default="on")
@@ -470,8 +552,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"machine: {machine()}")
     sections = {"env": bench_env, "run": bench_run, "updates": bench_updates, "rec-floor": bench_rec_floor}
+    sections["denormals"] = bench_denormals
     for name, fn in sections.items():
-        if args.what in ("all", name):
+        if args.what == name or (args.what == "all" and name != "denormals"):
             print(f"\n## {name}")
             save_section(name, fn(args), args.results)
     return 0

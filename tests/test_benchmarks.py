@@ -49,3 +49,31 @@ def test_timed_run_rows_replace_only_their_own_settings(tmp_path):
     assert throughput.row_key(rows[1]) == throughput.row_key(same_before) and rows[1]["wall_s"] > 0
     assert rows[1]["evaluations"] == 2 and rows[1]["update_rounds"] == 0  # learning starts at 1024 x 25 steps
     assert not os.listdir(checkpoints)  # the finished run's checkpoint folder is removed
+
+
+def test_denormals_section_times_a_checkpointed_and_a_new_model_in_both_float_modes(tmp_path, capsys):
+    # a checkpoint at 1,024 env steps (32 copies, as in the YAML the section builds its envs from)
+    run_dir = str(tmp_path / "run")
+    small = {"learning_starts": 500, "batch_size": 64}
+    kwargs = dict(algo="maddpg", task="spread", steps=2000, n_envs=32, agent_models=True, threads=1, overrides=small)
+    assert throughput.one_run(**kwargs, run_dir=run_dir, checkpoint_freq=1000, stop_after=1000) is None
+    results = tmp_path / "results.json"
+    argv = ["denormals", "--trained", run_dir, "--algo", "maddpg", "--repeats", "2", "--results", str(results)]
+    assert throughput.main(argv) == 0
+    section = json.loads(results.read_text())["denormals"]
+    assert section["checkpoint_steps"] == 1024
+    # the process that keeps denormals really keeps them in all its threads, the default one flushes them
+    assert section["keep_flushes"] is False and section["flush_flushes"] is True
+    assert [(r["model"], r["mode"]) for r in section["rows"]] == [
+        ("trained", "keep"),
+        ("new", "keep"),
+        ("trained", "flush"),
+        ("new", "flush"),
+    ]
+    assert all(len(r["round_ms"]) == 2 and min(r["round_ms"]) > 0 for r in section["rows"])
+    assert "| trained (1,024 env steps) |" in capsys.readouterr().out
+
+
+def test_denormals_section_names_a_folder_without_checkpoint(tmp_path):
+    with pytest.raises(SystemExit, match="denormals needs --trained DIR.*got '.*empty'"):
+        throughput.main(["denormals", "--trained", str(tmp_path / "empty"), "--results", str(tmp_path / "r.json")])
