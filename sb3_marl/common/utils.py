@@ -62,7 +62,7 @@ def flush_denormals() -> bool:
     Training drives the LSTM gates and the Adam statistics into saturation, and the float32 operations that then
     produce or read denormals (below 1.2e-38) take a slow path. On spread (2-core Intel Xeon VM, two threads) a
     Rec-MADDPG update round of the model trained to 500k env steps took 859 ms against 530 ms for a new model;
-    with this call both took 565 ms. Flushed values differ from the exact ones by less than 1.2e-38.
+    with this call 490 and 488 ms. Flushed values differ from the exact ones by less than 1.2e-38.
 
     The algorithms call this when they set up their model. It changes the float mode of the whole process. When
     torch's worker threads started before it (a large torch operation ran first), they keep denormals and a
