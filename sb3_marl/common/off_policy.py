@@ -225,7 +225,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
-        flush_denormals()  # saturated LSTM gates and Adam statistics: up to 1.6x slower rounds without it
+        flush_denormals()  # trained models hit denormals: 1.75x slower rounds without it (README)
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.observation_model = OtherAgentsObservationModel(

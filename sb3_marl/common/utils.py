@@ -59,10 +59,10 @@ def flush_denormals() -> bool:
     """Make torch flush denormal floats to zero (FTZ/DAZ, ``torch.set_flush_denormal``), in this thread and, when
     they start after this call, in torch's intra-op worker threads (new threads inherit the setting).
 
-    Training drives the LSTM gates and the Adam statistics into saturation, and the float32 operations that then
-    produce or read denormals (below 1.2e-38) take a slow path. On spread (2-core Intel Xeon VM, two threads) a
-    Rec-MADDPG update round of the model trained to 500k env steps took 859 ms against 530 ms for a new model;
-    with this call 490 and 488 ms. Flushed values differ from the exact ones by less than 1.2e-38.
+    As training goes on, more values reach the denormal range (below 1.2e-38; saturated LSTM gates are one
+    source), and float32 operations that produce or read denormals take a slow path. On spread (2-core Intel Xeon
+    VM, two threads) a Rec-MADDPG update round of the model trained to 500k env steps took 859 ms against 530 ms
+    for a new model; with this call 490 and 488 ms. Flushed values differ from the exact ones by less than 1.2e-38.
 
     The algorithms call this when they set up their model. It changes the float mode of the whole process. When
     torch's worker threads started before it (a large torch operation ran first), they keep denormals and a
@@ -78,7 +78,7 @@ def flush_denormals() -> bool:
         _warned_about_workers = True
         warnings.warn(
             "torch's worker threads started before sb3_marl set them to flush denormal floats, so updates late in "
-            "training can run up to 1.6x slower: create the model (or call "
+            "training can run 1.75x slower: create the model (or call "
             "sb3_marl.common.utils.flush_denormals()) before other large torch operations",
             stacklevel=2,
         )
