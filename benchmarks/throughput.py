@@ -53,6 +53,8 @@ COPIES = (1, 16, 256, 1024)
 NAIVE_REF = "2f48c93"
 #: env steps between the progress lines of a timed run
 PROGRESS_STEPS = 50_000
+#: sections that need an input (a checkpoint) and so are not part of ``all``
+NOT_IN_ALL = ("denormals",)
 
 
 def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
@@ -474,9 +476,8 @@ for _ in range(int(repeats)):
         for _ in range(3):
             model.train(1, model.batch_size)
         times[name].append((time.perf_counter() - start) / 3 * 1000)
-from sb3_marl.common.utils import _denormal_probe
-flushes = bool(_denormal_probe().eq(0).all())  # in every torch thread
-print(json.dumps({"checkpoint_steps": found[0], "flushes": flushes, "round_ms": times}))
+from sb3_marl.common.utils import flushes_denormals
+print(json.dumps({"checkpoint_steps": found[0], "flushes": flushes_denormals(), "round_ms": times}))
 """
 
 
@@ -554,7 +555,7 @@ def main(argv: list[str] | None = None) -> int:
     sections = {"env": bench_env, "run": bench_run, "updates": bench_updates, "rec-floor": bench_rec_floor}
     sections["denormals"] = bench_denormals
     for name, fn in sections.items():
-        if args.what == name or (args.what == "all" and name != "denormals"):
+        if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")
             save_section(name, fn(args), args.results)
     return 0

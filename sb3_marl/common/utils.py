@@ -45,14 +45,14 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
 _warned_about_workers = False
 
 
-def _denormal_probe() -> th.Tensor:
-    """Denormals doubled by every torch thread: 0 where a thread flushes them, 2x their value where it does not.
+def flushes_denormals() -> bool:
+    """Whether every torch thread flushes denormal floats: doubled denormals come back 0 from each thread that does.
 
     An elementwise op on more elements than torch's grain size (32768) per thread runs on all of them. The
     denormals are made from their bits: converting the float 1e-39 would already be flushed in this thread.
     """
     bits = th.full(((1 << 16) * max(th.get_num_threads(), 1),), 1 << 20, dtype=th.int32)  # 1.47e-39
-    return bits.view(th.float32) * 2
+    return bool((bits.view(th.float32) * 2).eq(0).all())
 
 
 def flush_denormals() -> bool:
@@ -73,7 +73,7 @@ def flush_denormals() -> bool:
     global _warned_about_workers
     if not th.set_flush_denormal(True):
         return False
-    flushed = bool(_denormal_probe().eq(0).all())
+    flushed = flushes_denormals()
     if not flushed and not _warned_about_workers:
         _warned_about_workers = True
         warnings.warn(
