@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from typing import Any
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def machine() -> dict[str, Any]:
@@ -32,3 +35,18 @@ def machine_line() -> str:
     """:func:`machine` as one line."""
     m = machine()
     return f"{m['cpu']}, {m['cores']} cores, {m['platform']}, Python {m['python']}, torch {m['torch']}"
+
+
+def code_commit() -> str | None:
+    """The git commit of the code a benchmark ran, ``+changes`` appended when the package or the benchmarks differ
+    from it (edited or new files); ``None`` outside a git checkout. A results file gathers sections from several
+    commits, so each section records its own."""
+
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", REPO, *args], capture_output=True, text=True, check=False)
+
+    head = git("rev-parse", "--short", "HEAD")
+    if head.returncode != 0:
+        return None
+    changed = git("status", "--porcelain", "--", "sb3_marl", "benchmarks/*.py").stdout.strip() != ""
+    return head.stdout.strip() + ("+changes" if changed else "")

@@ -39,7 +39,7 @@ import time
 from typing import Any
 
 import numpy as np
-from machine_info import machine
+from machine_info import code_commit, machine
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -65,6 +65,7 @@ def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
             results = json.load(f)
     results[name] = data
     results["machine"] = machine()
+    results.setdefault("commits", {})[name] = code_commit()
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(results, f, indent=1)
@@ -254,6 +255,7 @@ def one_run(
         "peak_rss_mb": round(times["peak_rss_mb"], 1),
         "segments": times["segments"],
         "checkpoint_s": round(times["checkpoint_s"], 2),
+        "commit": code_commit(),  # of the last segment; a resumed run should keep its code
     }
 
 

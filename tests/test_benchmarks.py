@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+import machine_info  # noqa: E402
 import throughput  # noqa: E402
 
 
@@ -44,11 +46,38 @@ def test_timed_run_rows_replace_only_their_own_settings(tmp_path):
     assert throughput.main(argv) == 0
     written = json.loads(results.read_text())
     assert written["env"] == {"rows": []}  # other sections stay
+    assert written["commits"] == {"run": machine_info.code_commit()}  # only the section written names its commit
     rows = written["run"]
     assert rows[0] == other and len(rows) == 2
     assert throughput.row_key(rows[1]) == throughput.row_key(same_before) and rows[1]["wall_s"] > 0
     assert rows[1]["evaluations"] == 2 and rows[1]["update_rounds"] == 0  # learning starts at 1024 x 25 steps
+    assert rows[1]["commit"] == machine_info.code_commit()
     assert not os.listdir(checkpoints)  # the finished run's checkpoint folder is removed
+
+
+def test_code_commit_names_head_and_marks_changed_code(tmp_path, monkeypatch):
+    monkeypatch.setattr(machine_info, "REPO", str(tmp_path))
+    assert machine_info.code_commit() is None  # not a git checkout
+
+    def git(*args: str) -> str:
+        ident = ["-c", "user.name=t", "-c", "user.email=t@t"]
+        return subprocess.run(["git", "-C", str(tmp_path), *ident, *args], capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    (tmp_path / "sb3_marl").mkdir()
+    (tmp_path / "sb3_marl" / "algo.py").write_text("x = 1\n")
+    (tmp_path / "results.json").write_text("{}")
+    git("add", ".")
+    git("commit", "-q", "-m", "first")
+    head = git("rev-parse", "--short", "HEAD").strip()
+    assert len(head) >= 7
+    (tmp_path / "results.json").write_text('{"run": []}')  # results are not code
+    assert machine_info.code_commit() == head
+    (tmp_path / "sb3_marl" / "new.py").write_text("y = 2\n")
+    assert machine_info.code_commit() == head + "+changes"
+    (tmp_path / "sb3_marl" / "new.py").unlink()
+    (tmp_path / "sb3_marl" / "algo.py").write_text("x = 2\n")
+    assert machine_info.code_commit() == head + "+changes"
 
 
 def test_denormals_section_times_a_checkpointed_and_a_new_model_in_both_float_modes(tmp_path, capsys):
