@@ -39,13 +39,16 @@ def machine_line() -> str:
 
 def code_commit() -> str | None:
     """The git commit of the code a benchmark ran, ``+changes`` appended when the package or the benchmarks differ
-    from it (edited or new files); ``None`` outside a git checkout. A results file gathers sections from several
-    commits, so each section records its own."""
+    from it (edited or new files); ``None`` outside a git checkout or without git, so that a finished benchmark
+    never fails on it. A results file gathers sections from several commits, so each section records its own."""
 
     def git(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run(["git", "-C", REPO, *args], capture_output=True, text=True, check=False)
 
-    head = git("rev-parse", "--short", "HEAD")
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+    except OSError:  # no git executable
+        return None
     if head.returncode != 0:
         return None
     changed = git("status", "--porcelain", "--", "sb3_marl", "benchmarks/*.py").stdout.strip() != ""

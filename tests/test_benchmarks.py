@@ -78,6 +78,8 @@ def test_code_commit_names_head_and_marks_changed_code(tmp_path, monkeypatch):
     (tmp_path / "sb3_marl" / "new.py").unlink()
     (tmp_path / "sb3_marl" / "algo.py").write_text("x = 2\n")
     assert machine_info.code_commit() == head + "+changes"
+    monkeypatch.setenv("PATH", str(tmp_path / "no-git-here"))  # a machine without git
+    assert machine_info.code_commit() is None
 
 
 def test_denormals_section_times_a_checkpointed_and_a_new_model_in_both_float_modes(tmp_path, capsys):
