@@ -6,6 +6,12 @@ task, algorithm and seed. Each cell is a normal zoo run named after its paramete
 (``<log-folder>/<algo>/<task>_<noise>_s<seed>``) that can be inspected, resumed or rendered on its own. Any
 other flag is passed to every zoo run (e.g. ``-n 300000 --eval-freq 5000``).
 
+``--skip-no-noise`` leaves out the no-noise cell. A ``--grid`` YAML file may hold
+``groups:``, a list of grids run one after the other in that order (a campaign ordered by what its cells
+decide); within a grid, runs go seed by seed, so a sweep stopped part-way holds whole seeds of every cell.
+Several sweeps may share one log folder: ``sweep_results.csv`` keeps the rows of runs that the current sweep does
+not include.
+
 ``--env-backend batched|mpe2`` is the zoo's ``--backend`` (env simulation) for every run.
 ``--backend ray [--address ...]`` runs one Ray task per run (``pip install 'sb3-marl[ray]'``); the log folder
 must then be storage that every node sees. Rerunning the same sweep skips finished runs and resumes interrupted
@@ -86,10 +92,19 @@ def parse_list(text: str | None, cast: type, flag: str, parser: argparse.Argumen
         parser.error(f"{flag} must be a comma-separated list of {cast.__name__}s, got {text!r}")
 
 
-def grid(tasks: list[str], algos: list[str], seeds: list[int], sigmas: list[float], taus: list[float]) -> list[Cell]:
-    """The union of a no-noise cell, the obs-noise levels and the action-noise levels, per task, algo, seed."""
-    noises = [("none", 0.0)] + [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
-    return [Cell(t, a, kind, level, s) for t in tasks for a in algos for kind, level in noises for s in seeds]
+def grid(
+    tasks: list[str],
+    algos: list[str],
+    seeds: list[int],
+    sigmas: list[float],
+    taus: list[float],
+    no_noise: bool = True,
+) -> list[Cell]:
+    """The union of a no-noise cell (unless ``no_noise`` is False), the obs-noise levels and the action-noise
+    levels, per task, algo and seed, seed by seed (all cells of seed 0 first)."""
+    noises = [("none", 0.0)] if no_noise else []
+    noises += [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
+    return [Cell(t, a, kind, level, s) for s in seeds for t in tasks for kind, level in noises for a in algos]
 
 
 def final_figures(run_dir: str) -> tuple[float, float]:
@@ -139,15 +154,30 @@ def run_cell(cell: Cell, log_folder: str, passthrough: list[str], threads: int) 
     return cell
 
 
-def write_results(cells: list[Cell], path: str) -> None:
+def read_results(path: str) -> list[dict[str, str]]:
+    """The rows of a results table (none when it does not exist or cannot be read)."""
+    try:
+        with open(path, newline="") as f:
+            return [row for row in csv.DictReader(f) if row.get("run_dir")]
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return []
+
+
+def write_results(cells: list[Cell], path: str, kept: list[dict[str, str]] | None = None) -> None:
+    """One row per cell, after the ``kept`` rows of runs that are not among the cells; a cell not run yet keeps
+    its ``kept`` row, if it has one."""
+    old = {(row.get("algo", ""), os.path.basename(os.path.normpath(row["run_dir"]))): row for row in kept or []}
+    rows = []
+    for cell in cells:
+        row = {k: v for k, v in asdict(cell).items() if k in COLUMNS}
+        row.update({k: cell.results.get(k, "") for k in COLUMNS if k not in row})
+        previous = old.pop((cell.algo, cell.name), None)
+        rows.append(previous if previous is not None and not cell.results else row)
     tmp = f"{path}.tmp"
     with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         writer.writeheader()
-        for cell in cells:
-            row = {k: v for k, v in asdict(cell).items() if k in COLUMNS}
-            row.update({k: cell.results.get(k, "") for k in COLUMNS if k not in row})
-            writer.writerow(row)
+        writer.writerows([*old.values(), *rows])
     os.replace(tmp, path)
 
 
@@ -163,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     seeds.add_argument("--n-seeds", type=int, default=None, help="seeds 0..N-1")
     parser.add_argument("--other-obs-sigma", default="", help="obs-noise levels, e.g. 0.2,0.4")
     parser.add_argument("--other-act-tau", default="", help="action-noise levels, e.g. 2,5")
+    parser.add_argument("--skip-no-noise", action="store_true", help="leave out the no-noise cell")
     parser.add_argument("-f", "--log-folder", default=os.path.join("logs", "sweep"))
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
     parser.add_argument("--backend", default="local", choices=("local", "ray"), help="local process pool or Ray")
@@ -205,22 +236,65 @@ def run_ray(cells: list[Cell], args: argparse.Namespace, passthrough: list[str],
         ray.shutdown()
 
 
+GRID_KEYS = ("tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau", "skip_no_noise")
+
+
 def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]:
-    """A YAML grid: ``tasks``, ``algos``, ``seeds`` or ``n_seeds``, ``other_obs_sigma``, ``other_act_tau`` (lists)
-    and ``zoo_args`` (a list of zoo flags passed to every run)."""
-    keys = {"tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau", "zoo_args"}
+    """A YAML grid: ``tasks``, ``algos``, ``seeds`` or ``n_seeds``, ``other_obs_sigma``, ``other_act_tau`` (lists),
+    ``skip_no_noise`` (bool) and ``zoo_args`` (a list of zoo flags passed to every run); or ``groups``, a list of
+    such grids (without ``zoo_args``) run in their order, beside a top-level ``zoo_args``."""
     try:
         with open(path) as f:
             data = yaml.safe_load(f) or {}
     except (OSError, yaml.YAMLError) as err:
         parser.error(f"--grid {path}: {err}")
-    if not isinstance(data, dict) or set(data) - keys:
-        parser.error(f"--grid {path}: expected a mapping with keys from {sorted(keys)}, got {data!r}")
+
+    def check(grid_data: Any, keys: set[str], where: str) -> None:
+        if not isinstance(grid_data, dict) or set(grid_data) - keys:
+            parser.error(f"--grid {path}: {where} must be a mapping with keys from {sorted(keys)}, got {grid_data!r}")
 
     def as_text(value: Any) -> str:
         return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
 
-    return {k: (v if k in ("n_seeds", "zoo_args") else as_text(v)) for k, v in data.items()}
+    def normalised(grid_data: dict[str, Any]) -> dict[str, Any]:
+        return {k: (v if k in ("n_seeds", "zoo_args", "skip_no_noise") else as_text(v)) for k, v in grid_data.items()}
+
+    if isinstance(data, dict) and "groups" in data:
+        check(data, {"groups", "zoo_args"}, "a file with groups")
+        if not isinstance(data["groups"], list) or not data["groups"]:
+            parser.error(f"--grid {path}: groups must be a non-empty list of grids, got {data['groups']!r}")
+        for i, group in enumerate(data["groups"]):
+            check(group, set(GRID_KEYS), f"group {i + 1}")
+        return {"groups": [normalised(g) for g in data["groups"]], "zoo_args": data.get("zoo_args", [])}
+    check(data, {*GRID_KEYS, "zoo_args"}, "the grid")
+    return normalised(data)
+
+
+def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser) -> list[Cell]:
+    """The cells of one grid (flags or one group of a grid file), checked."""
+    tasks = parse_list(spec.tasks, str, "--tasks", parser)
+    algos = parse_list(spec.algos, str, "--algos", parser)
+    for task in tasks:
+        if task not in known_tasks():
+            parser.error(f"unknown task {task!r}; known tasks: {', '.join(known_tasks())}")
+    for algo in algos:
+        if algo not in ALGOS:
+            parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGOS)}")
+    if spec.n_seeds is not None:
+        if not isinstance(spec.n_seeds, int) or spec.n_seeds < 1:
+            parser.error(f"--n-seeds must be >= 1, got {spec.n_seeds}")
+        seed_list = list(range(spec.n_seeds))
+    else:
+        seed_list = parse_list(spec.seeds or "0", int, "--seeds", parser)
+    sigmas = parse_list(spec.other_obs_sigma, float, "--other-obs-sigma", parser)
+    taus = parse_list(spec.other_act_tau, float, "--other-act-tau", parser)
+    if any(s < 0 for s in sigmas):
+        parser.error(f"--other-obs-sigma levels must be >= 0, got {sigmas}")
+    if any(t <= 0 for t in taus):
+        parser.error(f"--other-act-tau levels must be > 0, got {taus}")
+    if not isinstance(spec.skip_no_noise, bool):
+        parser.error(f"skip_no_noise must be true or false, got {spec.skip_no_noise!r}")
+    return grid(tasks, algos, seed_list, sigmas, taus, no_noise=not spec.skip_no_noise)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -228,38 +302,29 @@ def main(argv: list[str] | None = None) -> int:
     args, passthrough = parser.parse_known_args(argv)
     if args.env_backend is not None:
         passthrough = [*passthrough, "--backend", args.env_backend]
+    specs = [args]
     if args.grid:
         from_file = grid_from_file(args.grid, parser)
-        for key in ("tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau"):
-            if key in from_file:
-                setattr(args, key, from_file[key])
         passthrough = [str(a) for a in from_file.get("zoo_args", [])] + passthrough
-    tasks = parse_list(args.tasks, str, "--tasks", parser)
-    algos = parse_list(args.algos, str, "--algos", parser)
-    for task in tasks:
-        if task not in known_tasks():
-            parser.error(f"unknown task {task!r}; known tasks: {', '.join(known_tasks())}")
-    for algo in algos:
-        if algo not in ALGOS:
-            parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGOS)}")
-    if args.n_seeds is not None:
-        if not isinstance(args.n_seeds, int) or args.n_seeds < 1:
-            parser.error(f"--n-seeds must be >= 1, got {args.n_seeds}")
-        seed_list = list(range(args.n_seeds))
-    else:
-        seed_list = parse_list(args.seeds or "0", int, "--seeds", parser)
-    sigmas = parse_list(args.other_obs_sigma, float, "--other-obs-sigma", parser)
-    taus = parse_list(args.other_act_tau, float, "--other-act-tau", parser)
-    if any(s < 0 for s in sigmas):
-        parser.error(f"--other-obs-sigma levels must be >= 0, got {sigmas}")
-    if any(t <= 0 for t in taus):
-        parser.error(f"--other-act-tau levels must be > 0, got {taus}")
+        defaults = {k: parser.get_default(k) for k in GRID_KEYS}
+        if "groups" in from_file:
+            specs = [argparse.Namespace(**{**defaults, **group}) for group in from_file["groups"]]
+        else:
+            for key in GRID_KEYS:
+                if key in from_file:
+                    setattr(args, key, from_file[key])
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
-    cells = grid(tasks, algos, seed_list, sigmas, taus)
+    cells, seen = [], set()
+    for spec in specs:
+        for cell in cells_of(spec, parser):
+            if (cell.algo, cell.name) not in seen:  # a cell in two groups runs once
+                seen.add((cell.algo, cell.name))
+                cells.append(cell)
     args.log_folder = os.path.abspath(args.log_folder)  # the runs may start in other folders (Ray workers)
     os.makedirs(args.log_folder, exist_ok=True)
     results_path = os.path.join(args.log_folder, RESULTS_FILE)
+    kept = read_results(results_path)  # rows of other sweeps into this folder stay
     # threads per run so that workers x threads fits the cores
     threads = max(1, (os.cpu_count() or 1) // args.workers)
     print(
@@ -272,10 +337,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success {cell.results['final_success']:.2f}",
             flush=True,
         )
-        write_results(cells, results_path)
+        write_results(cells, results_path, kept)
 
     (run_ray if args.backend == "ray" else run_local)(cells, args, passthrough, threads, on_done)
-    write_results(cells, results_path)
+    write_results(cells, results_path, kept)
     failed = [c for c in cells if str(c.results.get("status", "")).startswith("failed")]
     print(f"done: {len(cells) - len(failed)} ok, {len(failed)} failed")
     return 1 if failed else 0

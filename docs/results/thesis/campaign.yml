@@ -1,0 +1,13 @@
+# The thesis campaign (issue 21): its decisive cells at the thesis settings, 1.5M env steps, 3 seeds, in the
+# order of what they decide. Run, resume and report with benchmarks/campaign.py (it calls sb3_marl.zoo.sweep).
+zoo_args: [--eval-episodes, "50"]
+groups:
+  # 1. the main obs-noise finding: Rec-MADDPG better at sigma 0.5-0.6, MADDPG better at >= 0.8 (Table B.1)
+  - {tasks: [speaker_listener], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_obs_sigma: [0.6, 1.0], skip_no_noise: true}
+  # 2. spread without noise
+  - {tasks: [spread], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2]}
+  # 3. spread under obs noise 0.6 and action noise 5
+  - {tasks: [spread], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_obs_sigma: [0.6], other_act_tau: [5], skip_no_noise: true}
+  # 4. as compute allows
+  - {tasks: [speaker_listener], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_act_tau: [11], skip_no_noise: true}
+  - {tasks: [reference], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_obs_sigma: [0.6], skip_no_noise: true}
