@@ -239,6 +239,30 @@ class MultiAgentReplayBuffer(BaseBuffer):
         """Uniform transitions (with replacement), each agent's view (MADDPG)."""
         return self.transitions(*self._transition_coords(batch_size))
 
+    def _episode_then_step(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The thesis code's step of each episode: ``randint(max_episode_steps) % length``."""
+        steps = self.rng.integers(0, self.max_episode_steps, size=len(rows)) % self.lengths[rows]
+        return rows, steps
+
+    def sample_by_episode(self, batch_size: int) -> MultiAgentSamples:
+        """Transitions as the thesis code draws them: a stored episode uniformly, then one of its steps
+        (:meth:`_episode_then_step`). Steps of short (successful) episodes and early steps are drawn more often
+        than under :meth:`sample` (``thesis_code_compat``)."""
+        stored = np.flatnonzero(self.lengths > 0)
+        if len(stored) == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        return self.transitions(*self._episode_then_step(stored[self.rng.integers(0, len(stored), size=batch_size)]))
+
+    def sample_recent_by_episode(self, batch_size: int, n_episodes: int) -> MultiAgentSamples:
+        """Transitions of the most recent ``n_episodes`` episodes as the thesis code draws them: an episode
+        uniformly among them, then one of its steps (agent-model training under ``thesis_code_compat``)."""
+        # rows in allocation order, newest first: the running episodes' rows, then the finished ones before them
+        back = (self.pos - 1 - np.arange(min(int(n_episodes), self.n_episodes))) % self.n_episodes
+        recent = back[self.lengths[back] > 0]
+        if len(recent) == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        return self.transitions(*self._episode_then_step(recent[self.rng.integers(0, len(recent), size=batch_size)]))
+
     def recent_coords(self, batch_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
         """(row, step) of transitions drawn uniformly from the most recent ``window`` stored ones."""
         reach = min(int(window), self.recent_window, self.n_added)
@@ -252,12 +276,14 @@ class MultiAgentReplayBuffer(BaseBuffer):
         """Transitions from the most recent ``window`` ones (agent-model training, Algorithm 4 / eq 3.7)."""
         return self.transitions(*self.recent_coords(batch_size, window))
 
-    def sample_episodes(self, batch_size: int) -> MultiAgentSamples:
-        """Uniform whole episodes (with replacement), each agent's view, padded to the longest one (Rec-MADDPG)."""
+    def sample_episodes(self, batch_size: int, pad_to_max: bool = False) -> MultiAgentSamples:
+        """Uniform whole episodes (with replacement), each agent's view, padded to the longest one (Rec-MADDPG),
+        or to ``max_episode_steps`` with ``pad_to_max``."""
         stored = np.flatnonzero(self.lengths > 0)
         if len(stored) == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        return self.episodes(stored[self.rng.integers(0, len(stored), size=batch_size)])
+        rows = stored[self.rng.integers(0, len(stored), size=batch_size)]
+        return self.episodes(rows, self.max_episode_steps if pad_to_max else None)
 
     def _obs_views(self, obs: np.ndarray, noise_of: Any, redraw: bool) -> np.ndarray:
         """``(n, *obs.shape)``: every agent's view of ``obs``; ``noise_of(i)`` gives viewer i's stored noise."""
@@ -299,9 +325,10 @@ class MultiAgentReplayBuffer(BaseBuffer):
             terminated=self.to_torch(self.terminated[rows, steps][:, None]),
         )
 
-    def episodes(self, rows: np.ndarray) -> MultiAgentSamples:
-        """Whole episodes of the given rows, padded to the longest of them; padded steps are zero, mask 0."""
-        length = int(self.lengths[rows].max())
+    def episodes(self, rows: np.ndarray, length: int | None = None) -> MultiAgentSamples:
+        """Whole episodes of the given rows, padded to the longest of them (or to ``length``); padded steps are
+        zero, mask 0."""
+        length = int(self.lengths[rows].max()) if length is None else int(length)
         mask = (np.arange(length)[None, :] < self.lengths[rows][:, None]).astype(np.float32)
         all_obs = self.observations[rows, : length + 1]
         if self.redraw_noise:

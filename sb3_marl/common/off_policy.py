@@ -363,14 +363,29 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         return pairs
 
     def _model_window(self) -> int:
-        if self.thesis_code_compat:
-            # The thesis code's window counts episodes: take that many episodes of the full length.
-            return self.model_window * self.max_episode_steps
+        """Transitions the recent-sample ring keeps (``model_window``; under ``thesis_code_compat`` the window
+        counts episodes and is sampled by :meth:`_sample_model_batch` without the ring)."""
         return self.model_window
 
     def _sample_model_batch(self) -> MultiAgentSamples:
-        """Recent transitions, each agent's view (agent-model training)."""
-        return self.replay_buffer.sample_recent(self.model_batch_size, self._model_window())
+        """Recent transitions, each agent's view (agent-model training): uniform over the last ``model_window``
+        transitions; the thesis code: an episode of the last ``model_window`` uniformly, then a step of it."""
+        if self.thesis_code_compat:
+            return self.replay_buffer.sample_recent_by_episode(self.model_batch_size, self.model_window)
+        return self.replay_buffer.sample_recent(self.model_batch_size, self.model_window)
+
+    @property
+    def _model_temperature(self) -> float:
+        """Temperature of the agent-model density: that of the exploration samples the model learns from; the
+        thesis code always used 1 (equal in the thesis's settings, where both are 1)."""
+        return 1.0 if self.thesis_code_compat else self.gumbel_temperature
+
+    def _model_loss_scale(self, j: int) -> float:
+        """Factor of the loss of a model of agent j: the sum over its action sub-spaces (1), or the thesis code's
+        mean over them (``1 / sub-spaces`` under ``thesis_code_compat``)."""
+        if self.thesis_code_compat and self.agent_spec.action_kinds[j] != BOX:
+            return 1.0 / len(self.agent_spec.action_splits[j])
+        return 1.0
 
     def _agent_model_loss(
         self, i: int, j: int, obs_view: th.Tensor, act_view: th.Tensor
@@ -384,9 +399,9 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             # A Gaussian likelihood with a fixed std: the negative log-likelihood is the squared error.
             return ((policy.box_action(j, logits) - target) ** 2).sum(-1).mean(), logits
         split = spec.action_splits[j]
-        nll = -relaxed_log_prob_split(logits, target, split, temperature=1.0).mean()
+        nll = -relaxed_log_prob_split(logits, target, split, temperature=self._model_temperature).mean()
         entropy = categorical_entropy_split(logits, split).mean()
-        return nll - self.model_entropy_coef * entropy, logits
+        return (nll - self.model_entropy_coef * entropy) * self._model_loss_scale(j), logits
 
     def _agent_model_losses(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
         """Eq 2.27 / 3.7 for every agent model (i, j) at once, from agent i's view of the batch.
@@ -403,9 +418,14 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         layout = policy.model_layout.to(batch.obs.device)
         logits = policy.agent_models(policy.model_obs(batch.obs))
         targets = policy.model_targets(batch.actions)
-        log_prob, entropy = layout.log_prob_and_entropy(logits, targets, temperature=1.0)
+        log_prob, entropy = layout.log_prob_and_entropy(logits, targets, temperature=self._model_temperature)
         per_member = layout.per_member(log_prob + self.model_entropy_coef * entropy)  # (pairs, B)
-        return -per_member.mean(1), logits
+        return -per_member.mean(1) * self._model_loss_scales(), logits
+
+    def _model_loss_scales(self) -> th.Tensor:
+        """:meth:`_model_loss_scale` of every agent model ``(pairs,)``."""
+        scales = [self._model_loss_scale(j) for _, j in self.policy.model_pairs]
+        return th.tensor(scales, dtype=th.float32, device=self.device)
 
     def _agent_model_grads(self, batch: MultiAgentSamples, trained: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:meth:`_agent_model_losses` with the gradient of ``sum(trained * losses)`` computed in closed form and
@@ -418,13 +438,18 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         """
         policy = self.policy
         layout = policy.model_layout.to(batch.obs.device)
+        scales = self._model_loss_scales()
         with th.no_grad():
             logits, inputs = policy.agent_models.forward_keeping_inputs(policy.model_obs(batch.obs))
             losses, grad = layout.model_loss_and_grad(
-                logits, policy.model_targets(batch.actions), self.model_entropy_coef, member_weights=trained
+                logits,
+                policy.model_targets(batch.actions),
+                self.model_entropy_coef,
+                temperature=self._model_temperature,
+                member_weights=trained * scales,
             )
         policy.agent_models.backward_relu(inputs, grad)
-        return losses, logits
+        return losses * scales, logits
 
     def _train_agent_models(self) -> dict[str, float]:
         """Algorithm 4 (TRAINMODELS): ``model_gradient_steps`` Adam steps on recent transitions of each view, all

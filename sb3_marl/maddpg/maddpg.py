@@ -58,18 +58,31 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         return episodes_for_transitions(self.buffer_size, self.max_episode_steps)
 
     def _sample_batch(self, batch_size: int) -> MultiAgentSamples:
-        """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i))."""
+        """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i)); the thesis code: an episode uniformly, then a step."""
+        if self.thesis_code_compat:
+            return self.replay_buffer.sample_by_episode(batch_size)
         return self.replay_buffer.sample(batch_size)
 
     # -- the critic along a batch: feedforward here; RecMADDPG runs its recurrent critics along episodes -----
     # All agents at once: inputs and outputs carry the agents on their first axis (agent i's view).
-    def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples) -> th.Tensor:
-        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch (over valid steps only for padded
-        episodes) -> ``(n,)``."""
+    def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples, padding: str = "exclude") -> th.Tensor:
+        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch -> ``(n,)``. For padded episodes:
+        ``"exclude"`` averages over valid steps only; the thesis code's losses average over all steps, with the
+        padded values (``"include"``) or with them zeroed (``"zero"``)."""
         n = x.shape[0]
-        if batch.mask is None:
+        if batch.mask is None or padding == "include":
             return x.reshape(n, -1).mean(1)
+        if padding == "zero":
+            return (x * batch.mask).reshape(n, -1).mean(1)
         return (x * batch.mask).reshape(n, -1).sum(1) / (batch.mask.sum() * x.shape[-1]).clamp_min(1.0)
+
+    def _loss_padding(self, term: str) -> str:
+        """How a loss term (``"critic"``, ``"actor_q"``, ``"actor_reg"``) treats padded steps: excluded, except
+        under ``thesis_code_compat`` (the thesis code's MSE over all steps of the padded batch, its masked Q
+        averaged over all steps, its logit regularizer unmasked)."""
+        if not self.thesis_code_compat:
+            return "exclude"
+        return {"critic": "include", "actor_q": "zero", "actor_reg": "include"}[term]
 
     def _q(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
         """``Q_i(o, a)`` of the stored data in every agent's view (``inputs`` ``(n, ..., in)``) -> ``(n, ..., 1)``."""
@@ -102,7 +115,7 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         """
         targets = self.critic_targets(batch)
         q = self._q(batch, self.policy.critic_inputs_all(batch.obs, batch.actions))
-        losses = self._batch_mean((q - targets) ** 2, batch)
+        losses = self._batch_mean((q - targets) ** 2, batch, self._loss_padding("critic"))
         return losses.sum(), losses, self._batch_mean(q.detach(), batch)
 
     def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
@@ -111,8 +124,8 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
         logits = policy.actors(policy.own_obs(batch.obs))
         branch = policy.with_own_actions(batch.actions, policy.joint_actions(logits))
         q = self._q_branch(batch, policy.critic_inputs_all(batch.obs, branch))
-        losses = -self._batch_mean(q, batch) + self.actor_logit_reg * self._batch_mean(
-            policy.logit_sq_mean(logits), batch
+        losses = -self._batch_mean(q, batch, self._loss_padding("actor_q")) + self.actor_logit_reg * self._batch_mean(
+            policy.logit_sq_mean(logits), batch, self._loss_padding("actor_reg")
         )
         return losses.sum(), losses
 

@@ -50,8 +50,9 @@ class RecMADDPG(MADDPG):
         return self.buffer_size  # buffer_size counts episodes
 
     def _sample_batch(self, batch_size: int) -> MultiAgentSamples:
-        """Uniform whole episodes (eq 3.2), zero-padded with a mask."""
-        return self.replay_buffer.sample_episodes(batch_size)
+        """Uniform whole episodes (eq 3.2), zero-padded with a mask (to the longest of the batch; the thesis code:
+        to the full episode length, whose padded steps its losses count)."""
+        return self.replay_buffer.sample_episodes(batch_size, pad_to_max=self.thesis_code_compat)
 
     def _q(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
         """Eq 3.4: Q along the stored episodes from the learned initial state (one LSTM pass with gradient)."""

@@ -36,7 +36,9 @@ def load_runs(sweep_dir: str) -> list[dict[str, Any]]:
             if not row["run_dir"]:
                 continue
             if not os.path.isdir(row["run_dir"]):  # a sweep folder copied elsewhere: <sweep>/<algo>/<run>
-                row["run_dir"] = os.path.join(sweep_dir, row["algo"], os.path.basename(os.path.normpath(row["run_dir"])))
+                row["run_dir"] = os.path.join(
+                    sweep_dir, row["algo"], os.path.basename(os.path.normpath(row["run_dir"]))
+                )
             evals = os.path.join(row["run_dir"], "evaluations.npz")
             if not os.path.exists(evals):
                 continue
