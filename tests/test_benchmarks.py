@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
@@ -108,3 +109,79 @@ def test_denormals_section_times_a_checkpointed_and_a_new_model_in_both_float_mo
 def test_denormals_section_names_a_folder_without_checkpoint(tmp_path):
     with pytest.raises(SystemExit, match="denormals needs --trained DIR.*got '.*empty'"):
         throughput.main(["denormals", "--trained", str(tmp_path / "empty"), "--results", str(tmp_path / "r.json")])
+
+
+def _finished_run(folder, algo, name, success, steps=(1000, 2000)):
+    run_dir = os.path.join(folder, algo, name)
+    os.makedirs(os.path.join(run_dir, name.split("_")[0]), exist_ok=True)
+    with open(os.path.join(run_dir, "run.yml"), "w") as f:
+        f.write("finished: true\n")
+    with open(os.path.join(run_dir, "replay_buffer.pkl"), "wb") as f:
+        f.write(b"big")
+    n = len(steps)
+    np.savez(
+        os.path.join(run_dir, "evaluations.npz"),
+        timesteps=np.array(steps),
+        results=np.full((n, 4), -1.0),
+        ep_lengths=np.full((n, 4), 25),
+        successes=np.stack(
+            [np.full(4, 0.0)] * (n - 1) + [np.array([1.0] * int(4 * success) + [0.0] * (4 - int(4 * success)))]
+        ),
+    )
+    return run_dir
+
+
+def test_campaign_sync_restore_status_and_report(tmp_path, monkeypatch):
+    import campaign
+
+    thesis_dir = tmp_path / "thesis"
+    monkeypatch.setattr(campaign, "THESIS_DIR", str(thesis_dir))
+    monkeypatch.setattr(campaign, "RUNS", str(thesis_dir / "runs"))
+    logs = str(tmp_path / "logs")
+    for seed in range(3):
+        _finished_run(logs, "maddpg", f"speaker_listener_obs0.6_s{seed}", 0.25)
+        _finished_run(logs, "rec_maddpg", f"speaker_listener_obs0.6_s{seed}", 1.0 if seed else 0.75)
+    os.makedirs(os.path.join(logs, "maddpg", "speaker_listener_obs1_s0"))
+    with open(os.path.join(logs, "maddpg", "speaker_listener_obs1_s0", "run.yml"), "w") as f:
+        f.write("finished: false\n")
+    assert campaign.cell_key("speaker_listener_obs0.6_s2") == ("speaker_listener", "obs", 0.6)
+    assert campaign.cell_key("spread_none_s0") == ("spread", "none", 0.0)
+    assert campaign.cell_key("reference_act5_s1") == ("reference", "act", 5.0)
+
+    assert campaign.main(["sync", "-f", logs]) == 0
+    kept = thesis_dir / "runs" / "rec_maddpg" / "speaker_listener_obs0.6_s1"
+    assert (kept / "evaluations.npz").exists() and (kept / "run.yml").exists()
+    assert not (kept / "replay_buffer.pkl").exists()  # checkpoints and buffers stay out of the repository
+    progress = (thesis_dir / "progress.md").read_text()
+    assert "6 of 42 runs finished" in progress and "| maddpg | speaker_listener_obs1_s0 | unfinished |" in progress
+
+    fresh = str(tmp_path / "new_machine")  # a new machine: the committed runs come back as finished
+    assert campaign.restore(fresh) == 6
+    assert sweep_status(os.path.join(fresh, "maddpg", "speaker_listener_obs0.6_s0")) == "finished"
+
+    assert campaign.main(["report"]) == 0
+    table = (thesis_dir / "comparison.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| speaker_listener | sigma = 0.6"))
+    assert "0.25 [" in row and "0.92 [" in row and "(3 seeds)" in row and row.endswith("| agrees |")
+    assert "| speaker_listener | sigma = 1 |" in table and "not yet run" in table
+    assert (thesis_dir / "report" / "report.md").exists()
+
+
+def sweep_status(run_dir):
+    from sb3_marl.zoo.sweep import run_status
+
+    return run_status(run_dir)
+
+
+def test_campaign_verdicts():
+    import campaign
+
+    def row(success, n=3, p=float("nan")):
+        return {"final_success": success, "n_seeds": n, "p_final_success_vs_maddpg": p}
+
+    assert campaign.verdict("rec_maddpg", row(0.9, p=0.01), row(0.3)) == "agrees"
+    assert campaign.verdict("rec_maddpg", row(0.9, p=0.2), row(0.3)).startswith("agrees (direction")
+    assert campaign.verdict("maddpg", row(0.9, p=0.01), row(0.3)) == "differs"
+    assert campaign.verdict("none", row(0.5, p=0.6), row(0.45)) == "agrees"
+    assert campaign.verdict("rec_maddpg", row(0.9, n=2), row(0.3)) == "not yet run"
+    assert campaign.verdict("rec_maddpg", None, row(0.3)) == "not yet run"

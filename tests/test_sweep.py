@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import os
 
@@ -246,3 +247,54 @@ def test_grid_from_a_yaml_file(tmp_path):
     path.write_text("task: spread\n")
     with pytest.raises(SystemExit):
         sweep.grid_from_file(str(path), parser)
+
+
+def test_grid_file_groups_run_in_order_seed_by_seed_without_no_noise_cells(tmp_path, capsys):
+    path = tmp_path / "campaign.yml"
+    path.write_text(
+        "zoo_args: [-n, '100']\n"
+        "groups:\n"
+        "  - {tasks: [speaker_listener], algos: [maddpg, rec_maddpg], seeds: [0, 1], other_obs_sigma: [0.6, 1.0],"
+        " skip_no_noise: true}\n"
+        "  - {tasks: [spread], algos: [maddpg], n_seeds: 1}\n"
+    )
+    parser = sweep.build_parser()
+    spec = sweep.grid_from_file(str(path), parser)
+    assert spec["zoo_args"] == ["-n", "100"]
+    defaults = {k: parser.get_default(k) for k in sweep.GRID_KEYS}
+    cells = [c for g in spec["groups"] for c in sweep.cells_of(argparse.Namespace(**{**defaults, **g}), parser)]
+    assert [(c.algo, c.name) for c in cells] == [
+        ("maddpg", "speaker_listener_obs0.6_s0"),
+        ("rec_maddpg", "speaker_listener_obs0.6_s0"),
+        ("maddpg", "speaker_listener_obs1_s0"),
+        ("rec_maddpg", "speaker_listener_obs1_s0"),
+        ("maddpg", "speaker_listener_obs0.6_s1"),
+        ("rec_maddpg", "speaker_listener_obs0.6_s1"),
+        ("maddpg", "speaker_listener_obs1_s1"),
+        ("rec_maddpg", "speaker_listener_obs1_s1"),
+        ("maddpg", "spread_none_s0"),
+    ]
+    assert [c.name for c in sweep.grid(["spread"], ["maddpg"], [0], [0.4], [], no_noise=False)] == ["spread_obs0.4_s0"]
+    path.write_text("groups:\n  - {tasks: [spread], sigma: [0.6]}\n")
+    with pytest.raises(SystemExit) as err:
+        sweep.grid_from_file(str(path), parser)
+    assert err.value.code == 2
+    assert "group 1 must be a mapping with keys from" in capsys.readouterr().err
+
+
+def test_results_table_keeps_the_rows_of_other_sweeps(tmp_path):
+    path = str(tmp_path / "sweep_results.csv")
+    first = sweep.grid(["spread"], ["maddpg"], [0, 1], [], [])
+    for cell in first:
+        cell.results.update(run_dir=cell.run_dir("/logs"), status="finished", final_success=0.5)
+    sweep.write_results(first, path)
+    # a second sweep into the same folder: one cell in common (not run yet here), one new
+    second = sweep.grid(["spread"], ["maddpg"], [1, 2], [], [])
+    second[1].results.update(run_dir=second[1].run_dir("/logs"), status="finished", final_success=0.25)
+    sweep.write_results(second, path, kept=sweep.read_results(path))
+    rows = {os.path.basename(r["run_dir"]) or r["seed"]: r for r in _results(str(tmp_path))}
+    assert rows["spread_none_s0"]["final_success"] == "0.5"  # the other sweep's run
+    assert rows["spread_none_s1"]["status"] == "finished"  # kept while this sweep has not run it
+    assert rows["spread_none_s2"]["final_success"] == "0.25"
+    assert len(rows) == 3
+    assert sweep.read_results(str(tmp_path / "missing.csv")) == []

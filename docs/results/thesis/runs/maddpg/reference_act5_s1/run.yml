@@ -1,0 +1,4 @@
+algo: maddpg
+finished: true
+seed: 1
+task: reference

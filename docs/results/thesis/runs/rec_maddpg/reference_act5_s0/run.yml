@@ -1,0 +1,4 @@
+algo: rec_maddpg
+finished: true
+seed: 0
+task: reference

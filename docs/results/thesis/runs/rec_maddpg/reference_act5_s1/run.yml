@@ -1,0 +1,4 @@
+algo: rec_maddpg
+finished: true
+seed: 1
+task: reference
