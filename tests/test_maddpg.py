@@ -15,7 +15,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv
 from toy_envs import FiveStepEnv
 
-from sb3_marl import MADDPG
+from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.common.distributions import (
     categorical_entropy_split,
@@ -33,7 +33,9 @@ SMALL = dict(batch_size=32, learning_starts=100, buffer_size=5000, model_batch_s
 
 
 def small_model(env="speaker_listener", **kwargs) -> MADDPG:
-    params = {**SMALL, "seed": 0, "device": "cpu", **kwargs}
+    # a task name as one env copy (by default it gets the zoo's 32): these tests count env steps one by one
+    one_copy = {"n_envs": 1} if isinstance(env, str) else {}
+    params = {**SMALL, **one_copy, "seed": 0, "device": "cpu", **kwargs}
     return MADDPG("MlpPolicy", env, **params)
 
 
@@ -88,7 +90,7 @@ def test_bad_env_and_arguments():
 
 
 def test_default_hyperparameters_are_the_thesis_ones():
-    model = MADDPG("MlpPolicy", "speaker_listener", buffer_size=1000)
+    model = MADDPG("MlpPolicy", "speaker_listener", buffer_size=1000, n_envs=1)
     assert (model.learning_rate, model.critic_learning_rate, model.gamma, model.tau) == (1e-3, 1e-2, 0.95, 0.01)
     assert (model.batch_size, model.train_freq.frequency, model.gradient_steps) == (1024, 100, 1)
     assert model.learning_starts == 1024 * 25  # openai/maddpg: batch x episode length
@@ -533,3 +535,51 @@ def test_agents_update_simultaneously_from_the_pre_update_parameters():
     for net in ("actors", "critics"):
         assert th.equal(flat_params(getattr(model.policy, net)[0]), flat_params(getattr(other.policy, net)[0]))
     assert not th.equal(flat_params(model.policy.actors[1]), flat_params(other.policy.actors[1]))
+
+
+# -- the default VecEnv of a task name (the zoo's) ------------------------------------------------------------
+@pytest.mark.parametrize("algo", [MADDPG, RecMADDPG])
+def test_a_task_name_gets_the_zoos_vec_env(algo):
+    from sb3_marl.envs.batched import BatchedParticleVecEnv
+    from sb3_marl.zoo.config import default_config_file, load_config_file
+
+    name = "maddpg" if algo is MADDPG else "rec_maddpg"
+    zoo = load_config_file(default_config_file(name))
+    assert {entry["n_envs"] for entry in zoo.values()} == {algo.default_n_envs} == {32}
+    policy = "MlpPolicy" if algo is MADDPG else "MlpLstm"
+    model = algo(policy, "spread", seed=3, device="cpu")
+    env = model.get_env()
+    assert isinstance(env, BatchedParticleVecEnv) and env.num_envs == model.n_envs == 32
+    # the same episodes as the zoo's make_vec_env(task, n_envs, seed)
+    zoo_obs = make_vec_env("spread", n_envs=32, seed=3).reset()
+    for key, value in env.reset().items():
+        np.testing.assert_array_equal(value, zoo_obs[key])
+    assert algo(policy, "spread", n_envs=8, device="cpu").n_envs == 8
+    assert algo(policy, make_parallel_env("spread"), device="cpu").n_envs == 1  # an instance: one copy
+    for bad in (0, -2, 2.5, True, "8"):
+        with pytest.raises(ValueError, match=f"n_envs must be a positive integer or None .*got {bad!r}"):
+            algo(policy, "spread", n_envs=bad)
+    with pytest.raises(ValueError, match="a ParallelEnv instance is one env copy"):
+        algo(policy, make_parallel_env("spread"), n_envs=4)
+    with pytest.raises(ValueError, match="n_envs=4 applies to a task name; the env given has 2 copies"):
+        algo(policy, make_vec_env("spread", n_envs=2), n_envs=4)
+
+
+def test_the_default_vec_env_trains_evaluates_saves_and_reloads(tmp_path):
+    model = MADDPG("MlpPolicy", "speaker_listener", learning_starts=640, batch_size=64, seed=0, device="cpu")
+    eval_env = make_vec_env("speaker_listener", n_envs=4, seed=1)
+    # SB3's eval_freq counts vector steps: 10 x 32 copies = every 320 env steps
+    eval_cb = EvalCallback(eval_env, n_eval_episodes=4, eval_freq=10, log_path=str(tmp_path), verbose=0)
+    model.learn(1280, callback=eval_cb)
+    assert model.num_timesteps == 1280 and model._n_updates == 6  # rounds at 700, 800, ..., 1200 env steps
+    assert np.load(tmp_path / "evaluations.npz")["timesteps"].tolist() == [320, 640, 960, 1280]
+    mean, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=8)
+    assert np.isfinite(mean)
+    model.save(tmp_path / "model")
+    loaded = MADDPG.load(tmp_path / "model", env="speaker_listener")  # as many copies as it was saved with
+    assert loaded.get_env().num_envs == 32
+    assert MADDPG.load(tmp_path / "model", env=make_vec_env("speaker_listener", n_envs=3)).get_env().num_envs == 3
+    loaded.set_env("speaker_listener")  # a task name: the model's own number of copies
+    assert loaded.get_env().num_envs == 32
+    loaded.learn(320, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 1600 and loaded._n_updates == 10

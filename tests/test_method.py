@@ -29,6 +29,7 @@ def trained(algo: type, task: str, steps: int = 300, **kwargs):
     from the online networks and every weight has moved."""
     small = dict(batch_size=8, buffer_size=200) if algo is RecMADDPG else dict(batch_size=32, buffer_size=5000)
     params = dict(
+        n_envs=1,
         learning_starts=50,
         train_freq=2,
         tau=0.05,
@@ -366,7 +367,7 @@ def frequencies(samples, n_episodes: int) -> np.ndarray:
 
 def test_compat_samples_transitions_as_the_thesis_code():
     lengths = [25, 4, 10, 7]
-    model = MADDPG("MlpPolicy", "speaker_listener", thesis_code_compat=True, seed=0, device="cpu")
+    model = MADDPG("MlpPolicy", "speaker_listener", thesis_code_compat=True, n_envs=1, seed=0, device="cpu")
     model.replay_buffer = coded_buffer(lengths)
     n = 200_000
     freq = frequencies(model._sample_batch(n), len(lengths))
@@ -385,7 +386,13 @@ def test_compat_samples_transitions_as_the_thesis_code():
 def test_compat_agent_models_sample_recent_episodes_as_the_thesis_code():
     lengths = [25, 4, 10, 7, 5, 25]
     model = MADDPG(
-        "MlpPolicy", "speaker_listener", use_agent_models=True, model_window=3, thesis_code_compat=True, seed=0
+        "MlpPolicy",
+        "speaker_listener",
+        use_agent_models=True,
+        model_window=3,
+        thesis_code_compat=True,
+        n_envs=1,
+        seed=0,
     )
     model.replay_buffer = coded_buffer(lengths)
     model.model_batch_size = 100_000

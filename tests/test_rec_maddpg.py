@@ -16,7 +16,9 @@ SMALL = dict(batch_size=8, learning_starts=100, buffer_size=200, model_batch_siz
 
 
 def small_rec(env="speaker_listener", **kwargs) -> RecMADDPG:
-    return RecMADDPG("MlpLstm", env, **{**SMALL, "seed": 0, "device": "cpu", **kwargs})
+    # a task name as one env copy (by default it gets the zoo's 32): these tests count env steps one by one
+    one_copy = {"n_envs": 1} if isinstance(env, str) else {}
+    return RecMADDPG("MlpLstm", env, **{**SMALL, **one_copy, "seed": 0, "device": "cpu", **kwargs})
 
 
 def flat_params(module: th.nn.Module) -> th.Tensor:
@@ -282,7 +284,7 @@ def test_save_load_with_the_episodic_buffer(tmp_path):
     loaded.learn(100, reset_num_timesteps=False)
     assert loaded._n_updates == model._n_updates + 1
     # one storage serves both algorithms, but only for the same agents
-    MADDPG("MlpPolicy", "reference", buffer_size=1000).save_replay_buffer(tmp_path / "other")
+    MADDPG("MlpPolicy", "reference", buffer_size=1000, n_envs=1).save_replay_buffer(tmp_path / "other")
     with pytest.raises(ValueError, match="stored for other agents"):
         loaded.load_replay_buffer(tmp_path / "other")
 

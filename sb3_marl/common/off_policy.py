@@ -20,7 +20,7 @@ from pettingzoo import ParallelEnv
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
@@ -61,6 +61,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
     policy: MultiAgentPolicy
     #: episode length used when the env does not tell its own (mpe2's default ``max_cycles``)
     default_max_episode_steps = 25
+    #: env copies a task name gets: the zoo's ``n_envs`` for every task (its YAML files; a test keeps them equal)
+    default_n_envs = 32
 
     def __init__(
         self,
@@ -89,6 +91,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         model_entropy_coef: float = 1e-3,
         thesis_code_compat: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
+        n_envs: int | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -131,7 +134,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
                 )
             policy = self.policy_aliases[policy]
         if env is not None:
-            env = self._wrap_env(env, verbose)
+            env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed)
             self.agent_spec: AgentSpec = get_agent_spec(env)
             #: the time axis of the episodic replay storage
             self.max_episode_steps = int(get_max_episode_steps(env) or self.default_max_episode_steps)
@@ -182,11 +185,37 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         return batch_size * cls.default_max_episode_steps
 
     # -- environments ----------------------------------------------------------------------------------
-    @staticmethod
-    def _wrap_env(env: Any, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        """A task name, a ParallelEnv, a :class:`MultiAgentEnv` or a VecEnv of them -> our VecEnv."""
-        if isinstance(env, (str, ParallelEnv)):
-            return make_vec_env(env)
+    @classmethod
+    def _wrap_env(
+        cls,
+        env: Any,
+        verbose: int = 0,
+        monitor_wrapper: bool = True,
+        n_envs: int | None = None,
+        seed: int | None = None,
+    ) -> VecEnv:
+        """A task name, a ParallelEnv, a :class:`MultiAgentEnv` or a VecEnv of them -> our VecEnv.
+
+        A task name gets the VecEnv the zoo builds: ``n_envs`` copies (default :attr:`default_n_envs`, the zoo's),
+        the batched simulator where it implements the task (``make_vec_env(backend="auto")``), seeded with
+        ``seed``. A ParallelEnv instance cannot be copied: it is one env copy on the mpe2 path (the batched
+        simulator builds the thesis tasks from their names).
+        """
+        if n_envs is not None and (isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1):
+            raise ValueError(f"n_envs must be a positive integer or None (the default copies), got {n_envs!r}")
+        if isinstance(env, str):
+            return make_vec_env(env, n_envs=int(n_envs or cls.default_n_envs), seed=seed)
+        if isinstance(env, ParallelEnv):
+            if n_envs not in (None, 1):
+                raise ValueError(
+                    f"n_envs={n_envs}: a ParallelEnv instance is one env copy; pass the task name, or "
+                    "make_vec_env(a function returning a new ParallelEnv, n_envs), for more"
+                )
+            return make_vec_env(env, seed=seed)
+        if n_envs is not None and getattr(env, "num_envs", 1) != n_envs:
+            raise ValueError(
+                f"n_envs={n_envs} applies to a task name; the env given has {getattr(env, 'num_envs', 1)} copies"
+            )
         if isinstance(env, VecEnv):
             get_agent_spec(env)  # raises a clear error for a VecEnv of something else
             return env
@@ -198,7 +227,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         )
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
-        env = self._wrap_env(env, self.verbose)
+        # a task name: as many copies as the model collects with now
+        env = self._wrap_env(env, self.verbose, n_envs=self.n_envs if isinstance(env, str) else None)
         spec = get_agent_spec(env)
         if spec != self.agent_spec:
             raise ValueError(
@@ -257,6 +287,16 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         if self.policy.model_optimizer is not None:
             names.append("policy.model_optimizer")
         return names, []
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, **kwargs: Any):  # type: ignore[override]
+        """SB3's ``load``; a task name as ``env`` gets as many copies as the model was saved with."""
+        if isinstance(env, str):
+            data, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+            if hasattr(path, "seek"):
+                path.seek(0)
+            env = cls._wrap_env(env, n_envs=int((data or {}).get("n_envs") or cls.default_n_envs))
+        return super().load(path, env=env, **kwargs)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         buffer = load_from_pkl(path, self.verbose)

@@ -330,6 +330,6 @@ class MultiAgentPolicy(BasePolicy):
         stacked = np.zeros((spec.n_agents, *first.shape[:-1], self.actors.in_max), dtype=np.float32)
         for i, name in enumerate(spec.names):
             stacked[i, ..., : spec.obs_dims[i]] = observation[name]
-        with th.no_grad():
+        with th.inference_mode():  # no autograd bookkeeping at all: the actions leave as numpy
             logits = self.actors(th.from_numpy(stacked).to(self.device))
             return self.joint_actions(logits, explore=True).cpu().numpy()

@@ -302,9 +302,9 @@ class SegmentedSimplex:
     def gumbel_softmax(self, logits: th.Tensor, temperature: float) -> th.Tensor:
         """A Gumbel-Softmax sample ``softmax((logits + g) / T)`` per sub-space -> concatenated actions."""
         z = self.gather(logits)
-        u = th.rand(z.shape, device=z.device)
-        gumbel = -th.log(-th.log(u + 1e-20) + 1e-20)
-        return self.scatter(_softmax((z + gumbel) / temperature))
+        # -log(-log(u + eps) + eps), the same operations in place (one small tensor instead of six)
+        gumbel = th.rand(z.shape, device=z.device).add_(1e-20).log_().neg_().add_(1e-20).log_().neg_()
+        return self.scatter(_softmax(gumbel.add_(z).div_(temperature)))
 
     def ungather(self, segments: th.Tensor) -> th.Tensor:
         """The adjoint of :meth:`gather`: ``(..., S, K)`` -> stacked ``(G, ..., D_max)``, the padding dropped and the

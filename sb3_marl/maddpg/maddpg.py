@@ -18,7 +18,8 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
     agents (thesis §3.1) and optional models of their policies (thesis §2.3.5).
 
     :param policy: ``"MlpPolicy"`` (alias ``"Mlp"``) or a policy class
-    :param env: a task name, a PettingZoo ParallelEnv, a :class:`~sb3_marl.envs.MultiAgentEnv` or a VecEnv of them
+    :param env: a task name (the zoo's VecEnv, see ``n_envs``), a PettingZoo ParallelEnv (one env copy), a
+        :class:`~sb3_marl.envs.MultiAgentEnv` or a VecEnv of them
     :param learning_rate: actors' Adam learning rate
     :param critic_learning_rate: critics' Adam learning rate
     :param buffer_size: replay capacity in transitions
@@ -42,6 +43,8 @@ class MADDPG(MultiAgentOffPolicyAlgorithm):
     :param model_entropy_coef: entropy bonus of the agent-model loss (lambda of eq 2.27)
     :param thesis_code_compat: the thesis code's semantics instead of the thesis text's (docs/deviations.md)
     :param policy_kwargs: passed to the policy (``net_arch``, ``activation_fn``, ``box_noise_std``)
+    :param n_envs: env copies of a task name given as ``env`` (default 32, the zoo's: the same VecEnv as
+        ``make_vec_env(task, 32, seed=seed)``, batched where the task allows); other envs keep their own copies
     :param stats_window_size: episodes in the rollout statistics
     :param tensorboard_log: TensorBoard log folder
     :param verbose: 0, 1 or 2

@@ -21,7 +21,7 @@ class RecMADDPG(MADDPG):
     """Recurrent MADDPG. Same parameters as :class:`~sb3_marl.MADDPG`, with the thesis's defaults for it:
 
     :param policy: ``"MlpLstmPolicy"`` (alias ``"MlpLstm"``) or a policy class
-    :param env: a task name, a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv of them
+    :param env: a task name (the zoo's VecEnv, see ``n_envs``), a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv
     :param buffer_size: replay capacity in **episodes** (thesis: 50,000)
     :param batch_size: **episodes** per update (thesis: 256)
     :param use_agent_models: models of the other agents in the targets (Algorithm 3 uses them; default on)
