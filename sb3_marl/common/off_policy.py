@@ -36,7 +36,7 @@ from sb3_marl.common.env_adapter import MultiAgentEnv, get_agent_spec, get_max_e
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
 from sb3_marl.common.policies import CRITIC_INPUTS, MultiAgentPolicy
 from sb3_marl.common.stacked import StackedMLP
-from sb3_marl.common.utils import flush_denormals
+from sb3_marl.common.utils import flush_denormals, keep_freed_memory
 
 SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
 
@@ -92,6 +92,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         thesis_code_compat: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         n_envs: int | None = None,
+        fast_cpu: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -153,6 +154,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         self.model_window = model_window
         self.model_entropy_coef = model_entropy_coef
         self.thesis_code_compat = thesis_code_compat
+        self.fast_cpu = bool(fast_cpu)
 
         super().__init__(
             policy=policy,
@@ -255,7 +257,10 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
-        flush_denormals()  # trained models hit denormals: 1.75x slower rounds without it (README)
+        if self.fast_cpu:
+            # process-wide, by choice: see the fast_cpu parameter (False leaves the process as it is)
+            flush_denormals()
+            keep_freed_memory()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.observation_model = OtherAgentsObservationModel(

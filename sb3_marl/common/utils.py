@@ -24,7 +24,8 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
     ``mmap_threshold`` come from the heap, and the heap keeps up to ``trim_threshold`` bytes free at its top.
     The replay storage (larger arrays) is still mapped on its own.
 
-    The zoo and the benchmarks call this at start. A library user calls it once before training.
+    The algorithms call this when they set up their model (``fast_cpu=True``, the default), the zoo and the
+    benchmarks at start.
     It changes how malloc behaves for the whole process. Results do not change.
 
     :param mmap_threshold: blocks at least this large get their own mapping
@@ -64,7 +65,8 @@ def flush_denormals() -> bool:
     VM, two threads) a Rec-MADDPG update round of the model trained to 500k env steps took 859 ms against 530 ms
     for a new model; with this call 490 and 488 ms. Flushed values differ from the exact ones by less than 1.2e-38.
 
-    The algorithms call this when they set up their model. It changes the float mode of the whole process. When
+    The algorithms call this when they set up their model (``fast_cpu=True``, the default). It changes the float
+    mode of the whole process. When
     torch's worker threads started before it (a large torch operation ran first), they keep denormals and a
     warning says so: call this, or create the model, before other torch work.
 
