@@ -74,3 +74,27 @@ print(flush_denormals(), flushed())
     assert "worker threads started before sb3_marl set them to flush denormal floats" in result.stderr
     # the calling thread flushes, the early worker threads do not
     assert result.stdout.split() == ["False", "(False,", "0.0)"]
+
+
+def test_fast_cpu_false_leaves_the_process_as_it_is():
+    result = _run_python(
+        DENORMAL_PROBE
+        + """
+th.set_num_threads(2)
+import sb3_marl.common.off_policy as off_policy
+from sb3_marl import MADDPG
+calls = []
+off_policy.keep_freed_memory = lambda: calls.append("keep")
+MADDPG("MlpPolicy", "speaker_listener", n_envs=1, device="cpu", fast_cpu=False)
+print(flushed(), calls)
+MADDPG("MlpPolicy", "speaker_listener", n_envs=1, device="cpu")
+print(flushed(), calls)
+"""
+    )
+    assert result.returncode == 0, result.stderr
+    first, second = result.stdout.strip().splitlines()
+    assert first == "(False, 2.938735877055719e-39) []"  # exact denormals, malloc untouched
+    # the default sets both up: this thread flushes (0.0); the worker threads, started by the first model's
+    # torch work, keep denormals, and the warning says so
+    assert second == "(False, 0.0) ['keep']"
+    assert "worker threads started before sb3_marl set them to flush denormal floats" in result.stderr
