@@ -472,18 +472,21 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         scales = [self._model_loss_scale(j) for _, j in self.policy.model_pairs]
         return th.tensor(scales, dtype=th.float32, device=self.device)
 
-    def _agent_model_grads(self, batch: MultiAgentSamples, trained: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def _agent_model_grads(
+        self, batch: MultiAgentSamples, trained: th.Tensor, scales: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
         """:meth:`_agent_model_losses` with the gradient of ``sum(trained * losses)`` computed in closed form and
         stored in the models' ``.grad`` (equal to autograd's; tested). The 20 steps of a round on 64 transitions
         are bound by autograd's per-operation cost, not by arithmetic (forward and backward on spread, 1 thread:
         4.8-6.2 ms with autograd, 3.1-4.3 ms this way).
 
         :param trained: ``(pairs,)`` 1 for the models that learn, 0 for the others
+        :param scales: :meth:`_model_loss_scales` (computed here when not given)
         :return: as :meth:`_agent_model_losses`
         """
         policy = self.policy
         layout = policy.model_layout.to(batch.obs.device)
-        scales = self._model_loss_scales()
+        scales = self._model_loss_scales() if scales is None else scales
         with th.no_grad():
             logits, inputs = policy.agent_models.forward_keeping_inputs(policy.model_obs(batch.obs))
             losses, grad = layout.model_loss_and_grad(
@@ -506,10 +509,11 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         # Members outside `pairs` (thesis_code_compat) get zero gradients: Adam leaves them untouched.
         trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32, device=self.device)
         closed_form = policy.all_simplex and isinstance(policy.agent_models.activation, th.nn.ReLU)
+        scales = self._model_loss_scales()  # once a round, not once a step
         for _ in range(self.model_gradient_steps):
             batch = self._sample_model_batch()
             if closed_form:
-                losses, logits = self._agent_model_grads(batch, trained)
+                losses, logits = self._agent_model_grads(batch, trained, scales)
             else:
                 losses, logits = self._agent_model_losses(batch)
                 policy.model_optimizer.zero_grad()
