@@ -583,3 +583,16 @@ def test_the_default_vec_env_trains_evaluates_saves_and_reloads(tmp_path):
     assert loaded.get_env().num_envs == 32
     loaded.learn(320, reset_num_timesteps=False)
     assert loaded.num_timesteps == 1600 and loaded._n_updates == 10
+
+
+def test_predict_errors_name_the_expected_observations():
+    model = small_model()
+    expected = r"\{'speaker_0': \(\.\.\., 3\), 'listener_0': \(\.\.\., 11\)\}"
+    with pytest.raises(ValueError, match=expected + r", got a ndarray of shape \(14,\)"):
+        model.predict(np.zeros(14, np.float32))
+    with pytest.raises(ValueError, match=expected + r": missing \['listener_0'\]"):
+        model.predict({"speaker_0": np.zeros(3, np.float32)})
+    with pytest.raises(ValueError, match=r"unknown keys \['x'\]; 'listener_0' has shape \(4, 10\)"):
+        model.predict({"speaker_0": np.zeros((4, 3)), "listener_0": np.zeros((4, 10)), "x": 1})
+    actions, _ = model.predict({"speaker_0": np.zeros((4, 3)), "listener_0": np.zeros((4, 11))})
+    assert actions.shape == (4, 8)

@@ -373,3 +373,31 @@ def test_enjoy_prints_episodes_and_writes_a_gif(tmp_path, capsys):
     assert "rl_model_7_steps.zip does not exist; models in" in capsys.readouterr().err
     assert enjoy.main(["--algo", "maddpg", "--task", "spread", "-f", logs]) == 2
     assert "no runs of maddpg on spread" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "params", [["batch_size:-5"], ["learning_rate:-1"], ["buffer_size:10"], ["tau:2"], ["model_window:0"]]
+)
+def test_a_rejected_value_leaves_no_run_folder(tmp_path, capsys, params):
+    assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", "-params", *params) == 2
+    assert "Traceback" not in capsys.readouterr().err
+    assert not os.path.exists(os.path.join(str(tmp_path), "logs", "maddpg"))  # nothing written, no number used
+    assert zoo(tmp_path, "--task", "spread", "--algo", "maddpg", *FAST_MADDPG, "-n", "300", "--eval-freq", "0") == 0
+    assert os.listdir(os.path.join(str(tmp_path), "logs", "maddpg")) == ["spread_1"]
+
+
+def test_a_run_that_cannot_train_says_so_and_config_records_every_hyperparameter(tmp_path, capsys):
+    assert zoo(tmp_path, "--task", "speaker_listener", "--algo", "maddpg", "-n", "640", "--eval-freq", "0") == 0
+    err = capsys.readouterr().err
+    assert "at or before learning_starts = 25,600 (the first update): it will not train" in err
+    assert "-params learning_starts:N" in err
+    with open(
+        os.path.join(str(tmp_path), "logs", "maddpg", "speaker_listener_1", "speaker_listener", "config.yml")
+    ) as f:
+        config = yaml.safe_load(f)
+    # the defaults the YAML does not name, resolved as the model ran with them
+    assert config["learning_starts"] == 25_600 and config["critic_inputs"] == "joint"
+    assert config["stats_window_size"] == 100 and config["fast_cpu"] is True and config["n_envs"] == 32
+    assert config["batch_size"] == 1024 and config["policy_kwargs"]["activation_fn"] == "nn.ReLU"
+    assert zoo(tmp_path, "--task", "speaker_listener", "--algo", "maddpg", *FAST_MADDPG, "-n", "400") == 0
+    assert "it will not train" not in capsys.readouterr().err

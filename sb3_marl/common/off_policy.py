@@ -313,6 +313,35 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         buffer.device = self.device
         self.replay_buffer = buffer
 
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict`` for a dict of the agents' observations (one or a batch); the joint action (softmax
+        probabilities per action sub-space when ``deterministic``). A wrong structure is a ValueError naming the
+        expected one."""
+        spec = self.agent_spec
+        expected = ", ".join(f"{name!r}: (..., {dim})" for name, dim in zip(spec.names, spec.obs_dims))
+        if not isinstance(observation, dict):
+            raise ValueError(
+                f"predict expects a dict of the agents' observations {{{expected}}}, got a {type(observation).__name__}"
+                + (f" of shape {np.shape(observation)}" if hasattr(observation, "shape") else "")
+            )
+        missing = [name for name in spec.names if name not in observation]
+        extra = [key for key in observation if key not in spec.names]
+        bad = [
+            f"{name!r} has shape {np.shape(observation[name])}"
+            for name, dim in zip(spec.names, spec.obs_dims)
+            if name in observation and (np.ndim(observation[name]) == 0 or np.shape(observation[name])[-1] != dim)
+        ]
+        if missing or extra or bad:
+            problems = [f"missing {missing}"] * bool(missing) + [f"unknown keys {extra}"] * bool(extra) + bad
+            raise ValueError(f"predict expects the agents' observations {{{expected}}}: {'; '.join(problems)}")
+        return super().predict(observation, state, episode_start, deterministic)
+
     # -- collecting ----------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
         """Exploration: each agent's Gumbel-Softmax sample, also during warm-up (the untrained policy's own

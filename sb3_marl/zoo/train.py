@@ -21,6 +21,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import TrainFreq
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
@@ -31,7 +32,9 @@ from sb3_marl.envs import known_tasks, make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.config import (
     ALGOS,
+    RUN_KEYS,
     ConfigError,
+    constructor_types,
     default_config_file,
     parse_key_values,
     task_hyperparams,
@@ -218,10 +221,28 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     }
 
 
-def write_run_files(run: dict[str, Any], args: argparse.Namespace, argv: list[str]) -> None:
+def resolved_hyperparams(model: Any, given: dict[str, Any]) -> dict[str, Any]:
+    """Every hyperparameter the model runs with, the defaults included (rl_zoo3's ``config.yml``): the run keys
+    given, then each constructor argument's value on the model."""
+    out = {k: v for k, v in given.items() if k in RUN_KEYS}
+    for name in constructor_types():
+        value = getattr(model, name, getattr(model, f"_{name}", given.get(name)))
+        if isinstance(value, TrainFreq):
+            value = int(value.frequency)
+        elif isinstance(value, np.generic):
+            value = value.item()
+        if value is None or isinstance(value, (bool, int, float, str)):
+            out[name] = value
+    out["policy_kwargs"] = given.get("policy_kwargs", {})
+    return out
+
+
+def write_run_files(
+    run: dict[str, Any], args: argparse.Namespace, argv: list[str], hyperparams: dict[str, Any]
+) -> None:
     run_dir, task = run["run_dir"], run["task"]
     os.makedirs(os.path.join(run_dir, task), exist_ok=True)
-    _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(run["hyperparams"]))
+    _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(hyperparams))
     _write_yaml(os.path.join(run_dir, task, "args.yml"), {k: v for k, v in vars(args).items()})
     with open(os.path.join(run_dir, "command.txt"), "w") as f:
         f.write("python -m sb3_marl.zoo " + " ".join(shlex.quote(a) for a in argv) + "\n")
@@ -281,19 +302,26 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         )
     except (ValueError, TypeError) as err:
         raise UserError(str(err)) from None
-    if not resuming:
-        write_run_files(run, args, argv)
 
     state = None
     if found:
         step, buffer = found
         model, state = ckpt.load_checkpoint(ALGO_CLASSES[algo], run_dir, step, buffer, env, run["device"])
     else:
-        model = build_model(run, env, verbose=0)
+        model = build_model(run, env, verbose=0)  # every value checked before anything is written
         # A trained agent (-i) trains n_timesteps more, as in rl_zoo3.
         run["total_timesteps"] = int(model.num_timesteps) + total
+        if not resuming:
+            write_run_files(run, args, argv, resolved_hyperparams(model, run["hyperparams"]))
         save_run_file(run)
     total = int(run.get("total_timesteps", total))
+    if model.learning_starts >= total and args.verbose >= 0:
+        print(
+            f"warning: the run ends at {total:,} env steps, at or before learning_starts = {model.learning_starts:,} "
+            "(the first update): it will not train. Set it lower with -params learning_starts:N, or run longer "
+            "with -n.",
+            file=sys.stderr,
+        )
 
     formats = ["tensorboard"] + (["stdout"] if args.verbose >= 1 else [])
     model.set_logger(configure(run["tensorboard_dir"], formats))
