@@ -233,3 +233,27 @@ def test_backend_selection_and_errors():
         make_vec_env("spread", backend="batched", speed=2)
     with pytest.raises(NotImplementedError, match="does not render"):
         make_vec_env("spread").get_images()
+
+
+def test_sb3_tools_read_the_batched_env_as_monitor_wrapped():
+    import warnings
+
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_marl import MADDPG
+
+    env = make_vec_env("reference", n_envs=4, seed=2)
+    assert env.env_is_wrapped(Monitor) == [True] * 4
+    model = MADDPG("MlpPolicy", "reference", n_envs=4, seed=0, device="cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "not wrapped with a Monitor wrapper" warning
+        returns, lengths = evaluate_policy(model, env, n_eval_episodes=4, return_episode_rewards=True)
+    # the Monitor-style episode returns equal the step rewards summed by hand over the same seeded episodes
+    env = make_vec_env("reference", n_envs=4, seed=2)
+    obs, total = env.reset(), np.zeros(4)
+    for _ in range(25):
+        obs, rewards, _, _ = env.step(model.predict(obs, deterministic=True)[0])
+        total += rewards
+    np.testing.assert_allclose(sorted(returns), sorted(total), rtol=1e-5, atol=1e-5)
+    assert lengths == [25] * 4

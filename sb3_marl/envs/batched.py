@@ -21,6 +21,7 @@ from collections import OrderedDict
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from sb3_marl.common.agents import AgentSpec
@@ -565,7 +566,9 @@ class BatchedParticleVecEnv(VecEnv):
         return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
+        # every copy reports its episodes as SB3's Monitor does (info["episode"] with r, l, t), so SB3's tools
+        # (evaluate_policy, EvalCallback) read them as a Monitor-wrapped env's
+        return [issubclass(Monitor, wrapper_class) for _ in self._get_indices(indices)]
 
     def get_images(self):
         raise NotImplementedError("the batched backend does not render; use make_vec_env(..., backend='mpe2')")
