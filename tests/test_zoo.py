@@ -401,3 +401,59 @@ def test_a_run_that_cannot_train_says_so_and_config_records_every_hyperparameter
     assert config["batch_size"] == 1024 and config["policy_kwargs"]["activation_fn"] == "nn.ReLU"
     assert zoo(tmp_path, "--task", "speaker_listener", "--algo", "maddpg", *FAST_MADDPG, "-n", "400") == 0
     assert "it will not train" not in capsys.readouterr().err
+
+
+def _unfinish(run_dir):
+    """Mark a finished run as interrupted (as a crash after its last checkpoint would leave it)."""
+    run_file = os.path.join(run_dir, "run.yml")
+    with open(run_file) as f:
+        run = yaml.safe_load(f)
+    run["finished"] = False
+    with open(run_file, "w") as f:
+        yaml.safe_dump(run, f)
+
+
+SHORT = ["--task", "speaker_listener", "--algo", "maddpg", *FAST_MADDPG, "-n", "1200", "--eval-freq", "400"]
+
+
+def test_resume_passes_over_a_damaged_checkpoint_and_reports_it(tmp_path, capsys):
+    assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--seed", "1", "--run-name", "straight") == 0
+    assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--seed", "1", "--run-name", "damaged") == 0
+    run_dir = str(tmp_path / "logs" / "maddpg" / "damaged")
+    assert sorted(n for n in os.listdir(run_dir) if "replay_buffer" in n) == [
+        "replay_buffer.pkl",
+        "replay_buffer.prev.pkl",
+    ]
+    _unfinish(run_dir)
+    with open(os.path.join(run_dir, "replay_buffer.pkl"), "r+b") as f:
+        f.truncate(1000)  # the newest checkpoint's buffer (800 env steps), cut short
+    capsys.readouterr()
+    assert zoo(tmp_path, "--resume", run_dir) == 0
+    err = capsys.readouterr().err
+    assert "replay_buffer.pkl is damaged" in err and "resuming from the checkpoint before it" in err
+    # continued exactly from the 400-step checkpoint: the straight run's results
+    a, b = (np.load(tmp_path / "logs" / "maddpg" / name / "evaluations.npz") for name in ("straight", "damaged"))
+    for key in ("timesteps", "results", "successes"):
+        np.testing.assert_array_equal(a[key], b[key])
+
+    _unfinish(run_dir)  # now both buffers are damaged: a clear error, exit 2, nothing lost
+    for name in ("replay_buffer.pkl", "replay_buffer.prev.pkl"):
+        with open(os.path.join(run_dir, name), "r+b") as f:
+            f.truncate(1000)
+    assert zoo(tmp_path, "--resume", run_dir) == 2
+    err = capsys.readouterr().err
+    assert "replay_buffer.prev.pkl is damaged" in err and "no intact checkpoint is left" in err
+    assert "Traceback" not in err and os.path.exists(os.path.join(run_dir, "evaluations.npz"))
+
+
+def test_resume_before_the_first_checkpoint_starts_over_into_a_new_tensorboard_run(tmp_path, capsys):
+    assert zoo(tmp_path, *SHORT, "--save-freq", "0", "--run-name", "early") == 0
+    run_dir = str(tmp_path / "logs" / "maddpg" / "early")
+    _unfinish(run_dir)
+    capsys.readouterr()
+    assert zoo(tmp_path, "--resume", run_dir) == 0
+    err = capsys.readouterr().err
+    assert "has no checkpoint yet: starting it over from env step 0" in err
+    tb = tmp_path / "logs" / "tensorboard" / "speaker_listener"
+    assert sorted(os.listdir(tb)) == ["MADDPG_early", "MADDPG_early_restart1"]
+    assert len(os.listdir(tb / "MADDPG_early")) == 1  # the first attempt's events file stays alone

@@ -1,10 +1,13 @@
 """Run checkpoints: everything needed to continue a run exactly where it was.
 
 A checkpoint at env step K is ``rl_model_K_steps.zip`` (parameters, optimizers, counters),
-``rl_model_K_steps.state.pkl`` (RNG states, the envs' and Monitors' states, the callbacks' state) and ONE
-``replay_buffer.pkl`` that every checkpoint overwrites. Every file is written to a temporary name and renamed,
-the buffer last: the buffer names its own step, and the model and state files of that step are always
-complete when the buffer is, so a crash at any moment leaves a consistent checkpoint.
+``rl_model_K_steps.state.pkl`` (RNG states, the envs' and Monitors' states, the callbacks' state) and the
+replay buffer. Two buffers are kept: ``replay_buffer.pkl`` of the newest checkpoint and
+``replay_buffer.prev.pkl`` of the one before (a buffer is the large file: up to 1.2 GB for Rec-MADDPG on spread
+with noise, so two and not more). Every file is written to a temporary name and renamed, the buffer last: the
+buffer names its own step, and the model and state files of that step are complete when the buffer is, so a
+crash at any moment leaves a consistent checkpoint. On resume a damaged file (truncated, unreadable) is reported
+and the newest intact checkpoint is taken instead.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import copy
 import os
 import pickle
 import random
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -24,6 +28,7 @@ from sb3_marl.common.callbacks import atomic_model_save
 from sb3_marl.envs.batched import BatchedParticleVecEnv
 
 BUFFER_FILE = "replay_buffer.pkl"
+PREV_BUFFER_FILE = "replay_buffer.prev.pkl"
 MONITOR_KEYS = (
     "t_start",
     "rewards",
@@ -99,20 +104,67 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
     model.replay_buffer.checkpoint_step = step
     tmp = os.path.join(run_dir, BUFFER_FILE + ".tmp")
     save_to_pkl(tmp, model.replay_buffer)
-    os.replace(tmp, os.path.join(run_dir, BUFFER_FILE))
+    current = os.path.join(run_dir, BUFFER_FILE)
+    if os.path.exists(current):
+        os.replace(current, os.path.join(run_dir, PREV_BUFFER_FILE))
+    os.replace(tmp, current)
     return step
 
 
-def latest_checkpoint(run_dir: str) -> tuple[int, Any] | None:
-    """``(step, replay buffer)`` of the newest complete checkpoint, or None."""
-    path = os.path.join(run_dir, BUFFER_FILE)
-    if not os.path.exists(path):
-        return None
-    buffer = load_from_pkl(path)
+class DamagedCheckpoint(Exception):
+    """A checkpoint file that exists but cannot be read; the message names it."""
+
+
+#: what reading a truncated or overwritten pickle or zip raises
+READ_ERRORS = (pickle.UnpicklingError, EOFError, OSError, ValueError, AttributeError, ImportError, IndexError, KeyError)
+
+
+def _intact(run_dir: str, name: str) -> tuple[int, Any]:
+    """``(step, buffer)`` of the checkpoint whose buffer is ``name``; DamagedCheckpoint naming the bad file."""
+    path = os.path.join(run_dir, name)
+    try:
+        buffer = load_from_pkl(path)
+    except READ_ERRORS as err:
+        raise DamagedCheckpoint(f"{path} is damaged ({type(err).__name__}: {err})") from None
     step = getattr(buffer, "checkpoint_step", None)
-    if step is None or not (os.path.exists(model_path(run_dir, step)) and os.path.exists(state_path(run_dir, step))):
-        return None
+    if step is None:
+        raise DamagedCheckpoint(f"{path} is not a checkpoint's replay buffer (it names no step)")
+    for part in (model_path(run_dir, step), state_path(run_dir, step)):
+        if not os.path.exists(part):
+            raise DamagedCheckpoint(f"{part} is missing (the checkpoint of {path})")
+    try:
+        with zipfile.ZipFile(model_path(run_dir, step)) as archive:
+            bad = archive.testzip()
+        if bad is not None:
+            raise zipfile.BadZipFile(f"bad entry {bad}")
+        load_state(run_dir, step)
+    except (zipfile.BadZipFile, *READ_ERRORS) as err:
+        raise DamagedCheckpoint(
+            f"the checkpoint at {step:,} env steps is damaged ({type(err).__name__}: {err})"
+        ) from None
     return step, buffer
+
+
+def latest_checkpoint(run_dir: str, damaged: list[str] | None = None) -> tuple[int, Any] | None:
+    """``(step, replay buffer)`` of the newest intact checkpoint, or None when there is none.
+
+    :param damaged: where to append a message for each damaged checkpoint passed over
+    :raise DamagedCheckpoint: checkpoint files exist but none of them is intact
+    """
+    problems = []
+    for name in (BUFFER_FILE, PREV_BUFFER_FILE):
+        if os.path.exists(os.path.join(run_dir, name)):
+            try:
+                found = _intact(run_dir, name)
+            except DamagedCheckpoint as err:
+                problems.append(str(err))
+                continue
+            if damaged is not None:
+                damaged.extend(problems)
+            return found
+    if problems:
+        raise DamagedCheckpoint("; ".join(problems) + "; no intact checkpoint is left to resume from")
+    return None
 
 
 def load_state(run_dir: str, step: int) -> dict[str, Any]:

@@ -129,6 +129,15 @@ def next_run_id(folder: str, task: str) -> int:
     return best + 1
 
 
+def next_tensorboard_dir(path: str) -> str:
+    """``<ALGO>_<N>`` -> the first free ``<ALGO>_<N>_restart<k>`` beside it."""
+    base = path.split("_restart")[0]
+    k = 1
+    while os.path.exists(f"{base}_restart{k}"):
+        k += 1
+    return f"{base}_restart{k}"
+
+
 def _yaml_safe(hyperparams: dict[str, Any]) -> dict[str, Any]:
     out = dict(hyperparams)
     if "policy_kwargs" in out:
@@ -289,8 +298,22 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     total = int(hp.get("n_timesteps", 1_500_000))
     n_envs = int(hp.get("n_envs", 1))
     resuming = args.resume is not None
+    damaged: list[str] = []
     try:
-        found = ckpt.latest_checkpoint(run_dir) if resuming else None
+        found = ckpt.latest_checkpoint(run_dir, damaged) if resuming else None
+    except ckpt.DamagedCheckpoint as err:
+        raise UserError(f"--resume {run_dir}: {err}") from None
+    for message in damaged:
+        print(f"warning: {message}; resuming from the checkpoint before it", file=sys.stderr)
+    if resuming and found is None:
+        # nothing to continue: the run starts over, into a TensorBoard run of its own
+        run["tensorboard_dir"] = next_tensorboard_dir(run["tensorboard_dir"])
+        print(
+            f"{run_dir} has no checkpoint yet: starting it over from env step 0 "
+            f"(TensorBoard: {run['tensorboard_dir']})",
+            file=sys.stderr,
+        )
+    try:
         backend = run.get("backend", "mpe2")  # runs written before the batched backend used mpe2
         env = make_vec_env(
             task, n_envs=n_envs, seed=None if found else run["seed"], backend=backend, **run["env_kwargs"]
