@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+import json
 import os
 import signal
 import subprocess
@@ -104,7 +105,9 @@ def test_train_writes_the_run_layout(tmp_path, task):
     data = np.load(run / "evaluations.npz")
     assert data["timesteps"].tolist() == [1000, 2000]
     assert data["results"].shape == data["ep_lengths"].shape == data["successes"].shape == (2, 4)
-    header = (run / "monitor.csv").read_text().splitlines()[0].split(",")
+    first, columns = (run / "monitor.csv").read_text().splitlines()[:2]
+    assert first.startswith("#") and json.loads(first[1:])["env_id"] == task  # SB3's Monitor header
+    header = columns.split(",")
     model = RecMADDPG.load(run / f"{task}.zip")
     assert header == ["r", "l", "t", "env", "is_success", *[f"return_{n}" for n in model.agent_spec.names]]
     config = yaml.safe_load((run / task / "config.yml").read_text())
@@ -457,3 +460,39 @@ def test_resume_before_the_first_checkpoint_starts_over_into_a_new_tensorboard_r
     tb = tmp_path / "logs" / "tensorboard" / "speaker_listener"
     assert sorted(os.listdir(tb)) == ["MADDPG_early", "MADDPG_early_restart1"]
     assert len(os.listdir(tb / "MADDPG_early")) == 1  # the first attempt's events file stays alone
+
+
+def test_monitor_csv_reads_with_sb3_and_rl_zoo3(tmp_path, capsys):
+    pytest.importorskip("pandas", reason="SB3's load_results needs pandas (the test extra installs it)")
+    from stable_baselines3.common.monitor import load_results
+
+    assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--run-name", "run") == 0
+    run_dir = tmp_path / "logs" / "maddpg" / "run"
+    frame = load_results(str(run_dir))
+    assert len(frame) >= 1200 // 25 - 8 and frame["l"].between(1, 25).all() and frame["l"].sum() <= 1200
+    assert {"r", "l", "t", "env", "is_success", "return_speaker_0", "return_listener_0"} <= set(frame.columns)
+    assert frame["t"].is_monotonic_increasing
+    # a resumed run appends, its times still counted from the first start
+    _unfinish(run_dir)
+    assert zoo(tmp_path, "--resume", str(run_dir)) == 0
+    resumed = load_results(str(run_dir))
+    assert len(resumed) == len(frame) and resumed["t"].iloc[-1] >= frame["t"].iloc[-1]
+
+    plot_train = pytest.importorskip(
+        "rl_zoo3.plots.plot_train", reason="rl_zoo3 is optional: pip install rl_zoo3 to run its plot_train on our logs"
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    argv = ["plot_train", "--algo", "maddpg", "--env", "run", "-f", str(tmp_path / "logs"), "-x", "steps", "-w", "10"]
+    shown = []
+    old_argv, old_show, sys.argv = sys.argv, plt.show, argv
+    plt.show = lambda *a, **k: shown.append(len(plt.gca().lines))
+    try:
+        plot_train.plot_train()
+    finally:
+        sys.argv, plt.show = old_argv, old_show
+        plt.close("all")
+    assert shown == [1]  # one training curve, read from our monitor.csv

@@ -7,6 +7,7 @@ multiple of the frequency, so results keep their meaning when ``n_envs`` changes
 from __future__ import annotations
 
 import csv
+import json
 import os
 import time
 from collections.abc import Callable
@@ -170,16 +171,20 @@ class EnvStepEvalCallback(BaseCallback):
 
 
 class EpisodeCSVCallback(BaseCallback):
-    """``monitor.csv`` of every finished training episode of every env copy, with per-agent returns.
+    """``monitor.csv`` of every finished training episode of every env copy, with per-agent returns, in SB3's
+    Monitor format (``stable_baselines3.common.monitor.load_results`` and rl_zoo3's ``plot_train`` read it).
 
-    Columns: ``r`` (mean-agent return), ``l``, ``t`` (seconds since start), ``env``, ``is_success`` and one
-    ``return_<agent>`` per agent. Rows are flushed at once; :meth:`truncate` cuts a file back to a checkpoint.
+    First line ``#{"t_start": ..., "env_id": ...}``, then the columns ``r`` (mean-agent return), ``l``, ``t``
+    (seconds since ``t_start``), and ours after them: ``env`` (the copy), ``is_success`` and one
+    ``return_<agent>`` per agent. Rows are flushed at once; :meth:`truncate` cuts a file back to a checkpoint,
+    and a resumed run appends, its ``t`` still counted from the first ``t_start``.
     """
 
-    def __init__(self, path: str, agent_names: tuple[str, ...], append: bool = False) -> None:
+    def __init__(self, path: str, agent_names: tuple[str, ...], append: bool = False, env_id: str = "") -> None:
         super().__init__()
         self.path = path
         self.columns = ["r", "l", "t", "env", "is_success", *[f"return_{n}" for n in agent_names]]
+        self.env_id = env_id
         self._append = append
         self._file = None
         self._writer = None
@@ -188,9 +193,18 @@ class EpisodeCSVCallback(BaseCallback):
     def _on_training_start(self) -> None:
         if self._file is None:
             exists = self._append and os.path.exists(self.path)
+            if exists:
+                with open(self.path) as f:
+                    first = f.readline()
+                if first.startswith("#"):
+                    try:
+                        self._t0 = float(json.loads(first[1:])["t_start"])
+                    except (ValueError, KeyError, TypeError):
+                        pass  # a damaged header: times count from now
             self._file = open(self.path, "a" if exists else "w", newline="")
             self._writer = csv.writer(self._file)
             if not exists:
+                self._file.write("#" + json.dumps({"t_start": self._t0, "env_id": self.env_id}) + "\n")
                 self._writer.writerow(self.columns)
                 self._file.flush()
 

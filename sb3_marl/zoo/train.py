@@ -365,7 +365,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         EpisodeCSVCallback.truncate(monitor_path, state["monitor_csv_bytes"])
         if eval_cb is not None and state.get("eval") is not None:
             eval_cb.set_state(state["eval"])
-    csv_cb = EpisodeCSVCallback(monitor_path, model.agent_spec.names, append=state is not None)
+    csv_cb = EpisodeCSVCallback(monitor_path, model.agent_spec.names, append=state is not None, env_id=task)
     callbacks.append(csv_cb)
     progress = ProgressBar(total) if args.progress else None
     if progress is not None:
