@@ -596,3 +596,11 @@ def test_predict_errors_name_the_expected_observations():
         model.predict({"speaker_0": np.zeros((4, 3)), "listener_0": np.zeros((4, 10)), "x": 1})
     actions, _ = model.predict({"speaker_0": np.zeros((4, 3)), "listener_0": np.zeros((4, 11))})
     assert actions.shape == (4, 8)
+
+
+def test_at_most_one_log_table_per_vector_step(capsys):
+    # 8 copies end their episodes in the same vector step: SB3 would dump once per finished episode
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=8, learning_starts=100, batch_size=32, verbose=1)
+    model.learn(400, log_interval=1)
+    tables = [line for line in capsys.readouterr().out.splitlines() if line.startswith("|    total_timesteps")]
+    assert [int(line.split("|")[2]) for line in tables] == [200, 400]

@@ -496,3 +496,23 @@ def test_monitor_csv_reads_with_sb3_and_rl_zoo3(tmp_path, capsys):
         sys.argv, plt.show = old_argv, old_show
         plt.close("all")
     assert shown == [1]  # one training curve, read from our monitor.csv
+
+
+def test_console_prints_a_table_per_log_interval_an_eval_line_and_progress(tmp_path, capsys):
+    args = ["--task", "speaker_listener", "--algo", "maddpg", *FAST_MADDPG, "-n", "1200", "--eval-freq", "400"]
+    assert zoo(tmp_path, *args, "--log-interval", "400", "--save-freq", "0", "-v", "1") == 0
+    out = capsys.readouterr().out.splitlines()
+    tables = [line for line in out if line.startswith("|    total_timesteps")]
+    steps = [int(line.split("|")[2]) for line in tables]
+    assert steps == [400, 800, 1200]  # one table per interval, never two for one vector step
+    evals = [line for line in out if line.startswith("eval at ")]
+    assert [line.split(":")[0] for line in evals] == [
+        "eval at 400 env steps",
+        "eval at 800 env steps",
+        "eval at 1,200 env steps",
+    ]
+    progress = [line for line in out if "env steps/s, ETA" in line]  # piped: plain lines, no bar
+    assert [line.split(" ")[0] for line in progress] == ["400/1,200", "800/1,200", "1,200/1,200"]
+    assert len(out) < 150  # three tables of ~35 lines, three eval lines, three progress lines, the header
+    assert zoo(tmp_path, *args, "--log-interval", "0") == 2
+    assert "--log-interval must be >= 1 env step, got 0" in capsys.readouterr().err

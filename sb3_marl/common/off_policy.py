@@ -358,6 +358,11 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
                 self._agent_ep_returns.append(np.asarray(info["agent_returns"], dtype=np.float64))
 
     def dump_logs(self) -> None:
+        # SB3 dumps once per log_interval finished episodes, so several times in one vector step when many env
+        # copies finish together: once per vector step is enough (the values are the same)
+        if getattr(self, "_last_dump_step", None) == self.num_timesteps:
+            return
+        self._last_dump_step = self.num_timesteps
         if self._agent_ep_returns:
             returns = np.stack(list(self._agent_ep_returns))
             for i, name in enumerate(self.agent_spec.names):

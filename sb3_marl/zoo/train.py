@@ -40,6 +40,7 @@ from sb3_marl.zoo.config import (
     task_hyperparams,
     validate_hyperparams,
 )
+from sb3_marl.zoo.console import ConsoleProgress, EnvStepTableOutput
 
 ALGO_CLASSES = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}
 TB_NAMES = {"maddpg": "MADDPG", "rec_maddpg": "RecMADDPG"}
@@ -48,29 +49,6 @@ RUN_FILE = "run.yml"  # marks a folder as a zoo run and records its progress
 
 class UserError(Exception):
     """A mistake on the command line: printed as one message, exit code 2."""
-
-
-class ProgressBar(BaseCallback):
-    """One progress bar over the whole run (SB3's restarts at every ``learn`` call)."""
-
-    def __init__(self, total: int) -> None:
-        super().__init__()
-        self.total = total
-        self.bar = None
-
-    def _on_training_start(self) -> None:
-        if self.bar is None:
-            from tqdm.rich import tqdm
-
-            self.bar = tqdm(total=self.total, initial=self.model.num_timesteps)
-
-    def _on_step(self) -> bool:
-        self.bar.update(self.model.num_timesteps - self.bar.n)
-        return True
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,7 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--run-name", default=None, help="run folder name instead of <task>_<N>")
     parser.add_argument("-i", "--trained-agent", default=None, help="continue training this model (.zip)")
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
+    parser.add_argument(
+        "-P", "--progress", action="store_true", help="a progress bar even when the output is not a terminal"
+    )
+    parser.add_argument(
+        "--log-interval",
+        type=int,
+        default=25_000,
+        help="env steps between two log tables (and progress lines when piped) on the console (default: 25,000)",
+    )
     parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue an interrupted run")
     parser.add_argument(
         "--backend",
@@ -179,6 +165,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         raise UserError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
     if args.threads < 1:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
+    if args.log_interval < 1:
+        raise UserError(f"--log-interval must be >= 1 env step, got {args.log_interval}")
     conf_file = args.conf_file or default_config_file(args.algo)
     hyperparams = task_hyperparams(conf_file, args.task)
     hyperparams.update(validate_hyperparams(parse_key_values(args.hyperparams, "-params"), "-params"))
@@ -346,8 +334,11 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
             file=sys.stderr,
         )
 
-    formats = ["tensorboard"] + (["stdout"] if args.verbose >= 1 else [])
-    model.set_logger(configure(run["tensorboard_dir"], formats))
+    logger = configure(run["tensorboard_dir"], ["tensorboard"])
+    table = EnvStepTableOutput(args.log_interval)
+    if args.verbose >= 1:  # the console: one table per --log-interval env steps; TensorBoard gets everything
+        logger.output_formats.append(table)
+    model.set_logger(logger)
     callbacks: list[BaseCallback] = []
     eval_cb = None
     if eval_env is not None:
@@ -367,8 +358,9 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
             eval_cb.set_state(state["eval"])
     csv_cb = EpisodeCSVCallback(monitor_path, model.agent_spec.names, append=state is not None, env_id=task)
     callbacks.append(csv_cb)
-    progress = ProgressBar(total) if args.progress else None
-    if progress is not None:
+    progress = None
+    if args.verbose >= 1:  # after the evaluation, whose result it prints
+        progress = ConsoleProgress(total, args.log_interval, eval_cb, bar=True if args.progress else None)
         callbacks.append(progress)
 
     if args.verbose >= 1:
@@ -406,6 +398,8 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         if progress is not None:
             progress.close()
 
+    if args.verbose >= 1:
+        table.finish(model.num_timesteps)
     atomic_model_save(model, os.path.join(run_dir, f"{task}.zip"))
     run["finished"] = True
     save_run_file(run)
