@@ -322,7 +322,7 @@ def cmd_report(args: argparse.Namespace) -> int:
                 return "-"
             return (
                 f"{row['final_success']:.2f} [{row['final_success_ci_low']:.2f}, {row['final_success_ci_high']:.2f}] "
-                f"({row['n_seeds']} seeds)"
+                f"({row['n_seeds']} seed{'s' if row['n_seeds'] != 1 else ''})"
             )
 
         p = (

@@ -600,7 +600,9 @@ def test_predict_errors_name_the_expected_observations():
 
 def test_at_most_one_log_table_per_vector_step(capsys):
     # 8 copies end their episodes in the same vector step: SB3 would dump once per finished episode
-    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=8, learning_starts=100, batch_size=32, verbose=1)
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=8, learning_starts=100, batch_size=32, seed=0, verbose=1)
     model.learn(400, log_interval=1)
     tables = [line for line in capsys.readouterr().out.splitlines() if line.startswith("|    total_timesteps")]
-    assert [int(line.split("|")[2]) for line in tables] == [200, 400]
+    steps = [int(line.split("|")[2]) for line in tables]
+    # the time limit ends all 8 episodes at 200 and 400 env steps (early successes add their own vector steps)
+    assert {200, 400} <= set(steps) and len(steps) == len(set(steps))
