@@ -2,6 +2,7 @@
 
     python benchmarks/learning.py --algo maddpg --task speaker_listener --seeds 0,1,2
     python benchmarks/learning.py --algo rec_maddpg --task reference --other-act-tau 5
+    python benchmarks/learning.py --algo rec_maddpg_lstm_actor --task spread --other-obs-sigma 0.6
 
 Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
 ``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
@@ -85,10 +86,10 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     keep_freed_memory()
 
     algo_cls = {"maddpg": MADDPG}
-    if args["algo"] == "rec_maddpg":
+    if args["algo"] in ("rec_maddpg", "rec_maddpg_lstm_actor"):
         from sb3_marl import RecMADDPG
 
-        algo_cls["rec_maddpg"] = RecMADDPG
+        algo_cls[args["algo"]] = RecMADDPG
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
     stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
@@ -108,6 +109,8 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
         thesis_code_compat=args.get("thesis_code_compat", False),
         device="cpu",
     )
+    if args["algo"] == "rec_maddpg_lstm_actor":  # Rec-MADDPG with recurrent actors (issue 22)
+        kwargs["policy_kwargs"] = dict(recurrent_actor=True)
     if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
         model = cls.load(ckpt_path, env=env, device="cpu")
         model.load_replay_buffer(buffer_path)
@@ -170,7 +173,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algo", default="maddpg", choices=["maddpg", "rec_maddpg"])
+    parser.add_argument("--algo", default="maddpg", choices=["maddpg", "rec_maddpg", "rec_maddpg_lstm_actor"])
     parser.add_argument("--task", default="speaker_listener")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--timesteps", type=int, default=1_500_000)

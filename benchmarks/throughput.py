@@ -1,7 +1,7 @@
 """Speed of the batched paths against the reference paths, in one run so that the ratios hold (issue 7).
 
     python benchmarks/throughput.py all [--threads 1] [--steps 1500000]
-    python benchmarks/throughput.py env | run | updates | rec-floor | denormals | compile
+    python benchmarks/throughput.py env | run | updates | rec-floor | denormals | compile | recurrent-actor
 
 1. ``env``: env steps/s of one mpe2 env (``make_vec_env(backend="mpe2")``: our adapter around the thesis task on
    mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
@@ -18,6 +18,8 @@
    a whole update round.
 6. ``compile``: ms per update round and per round of agent-model steps with ``compile_agent_models`` off and
    on, the two models in one process, timed in alternated blocks (medians), and the compilation's cost.
+7. ``recurrent-actor``: ms per Rec-MADDPG update round and per exploration step with MLP and with recurrent actors
+   (``policy_kwargs=dict(recurrent_actor=True)``), thesis settings with agent models, alternated in one process.
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -59,6 +61,7 @@ NAIVE_REF = "2f48c93"
 PROGRESS_STEPS = 50_000
 #: sections that need an input (a checkpoint) and so are not part of ``all``
 NOT_IN_ALL = ("denormals", "compile")
+SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor")
 
 
 def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
@@ -410,7 +413,7 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
 
     from sb3_marl import RecMADDPG
     from sb3_marl.common.utils import keep_freed_memory
-    from sb3_marl.rec_maddpg.policies import StackedRecurrentCritics
+    from sb3_marl.rec_maddpg.policies import StackedRecurrent
 
     th.set_num_threads(args.threads)
     keep_freed_memory()
@@ -429,8 +432,8 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
             # with BPTT (nn.LSTM), the target critics' states, the updated critics' states for the actor loss
             q = th.stack([critic.sequence(x)[0] for critic, x in zip(policy.critics, inputs)])
             q.sum().backward()
-            StackedRecurrentCritics(policy.critics_target).states(inputs)
-            StackedRecurrentCritics(policy.critics).states(inputs)
+            StackedRecurrent(policy.critics_target).states(inputs)
+            StackedRecurrent(policy.critics).states(inputs)
 
         def whole(model=model) -> None:
             model.train(1, model.batch_size)
@@ -576,15 +579,66 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
     return {"threads": args.threads, "repeats": args.repeats, "note": note, "rows": rows}
 
 
+# -- 7. recurrent actors (issue 22): their cost beside Rec-MADDPG's ---------------------------------------------
+def bench_recurrent_actor(args: argparse.Namespace) -> dict[str, Any]:
+    """Rec-MADDPG with MLP and with recurrent actors, thesis settings with agent models, in this process: ms per
+    update round and per exploration step of the collection (all env copies), alternated, medians."""
+    import torch as th
+
+    from sb3_marl import RecMADDPG
+
+    th.set_num_threads(args.threads)
+    rows = []
+    print("| task | round, MLP actors (ms) | recurrent actors (ms) | ratio | act, MLP (ms) | recurrent (ms) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for task in args.tasks.split(","):
+        policy, n_envs, hp = thesis_settings("rec_maddpg", task, agent_models=True)
+        models = {}
+        for recurrent in (False, True):
+            kwargs = {**hp, "policy_kwargs": {**hp.get("policy_kwargs", {}), "recurrent_actor": recurrent}}
+            model = RecMADDPG(policy, task, n_envs=n_envs, seed=0, device="cpu", **kwargs)
+            model.learn(model.learning_starts)
+            model.train(1, model.batch_size)  # warm-up
+            models[recurrent] = model
+        times: dict[tuple[bool, str], list[float]] = {}
+        for _ in range(args.repeats):
+            for recurrent, model in models.items():
+                start = time.perf_counter()
+                model.train(1, model.batch_size)
+                times.setdefault((recurrent, "round"), []).append(time.perf_counter() - start)
+                start = time.perf_counter()
+                for _ in range(25):
+                    model._sample_action(0, None, model.n_envs)
+                times.setdefault((recurrent, "act"), []).append((time.perf_counter() - start) / 25)
+        med = {key: 1000 * float(np.median(v)) for key, v in times.items()}
+        row = {
+            "task": task,
+            "n_envs": n_envs,
+            "mlp_round_ms": med[(False, "round")],
+            "recurrent_round_ms": med[(True, "round")],
+            "mlp_act_ms": med[(False, "act")],
+            "recurrent_act_ms": med[(True, "act")],
+        }
+        row["round_ratio"] = row["recurrent_round_ms"] / row["mlp_round_ms"]
+        rows.append(row)
+        print(
+            f"| {task} | {row['mlp_round_ms']:.1f} | {row['recurrent_round_ms']:.1f} | {row['round_ratio']:.2f} | "
+            f"{row['mlp_act_ms']:.2f} | {row['recurrent_act_ms']:.2f} |",
+            flush=True,
+        )
+    note = "medians of alternated rounds (256 episodes, agent models on); act = one exploration step of all copies"
+    return {"threads": args.threads, "repeats": args.repeats, "note": note, "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["all", "env", "run", "updates", "rec-floor", "denormals", "compile", "_run"])
+    parser.add_argument("what", choices=[*SECTIONS, "all", "_run"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds per env measurement")
     parser.add_argument("--steps", type=int, default=1_500_000, help="env steps of each timed run")
     parser.add_argument("--n-envs", type=int, default=None, help="env copies of the timed runs (default: YAML's)")
     parser.add_argument("--algos", default="maddpg", help="algorithms of the timed runs and of compile")
-    parser.add_argument("--tasks", default=",".join(TASKS), help="tasks of compile")
+    parser.add_argument("--tasks", default=",".join(TASKS), help="tasks of compile and recurrent-actor")
     parser.add_argument("--agent-models", default="off,on", help="agent models in the timed runs (off, on)")
     parser.add_argument("--repeats", type=int, default=10, help="update rounds per timing")
     parser.add_argument("--naive-ref", default=NAIVE_REF, help="git commit of the naive (per-agent) networks")
@@ -620,6 +674,7 @@ def main(argv: list[str] | None = None) -> int:
     sections = {"env": bench_env, "run": bench_run, "updates": bench_updates, "rec-floor": bench_rec_floor}
     sections["denormals"] = bench_denormals
     sections["compile"] = bench_compile
+    sections["recurrent-actor"] = bench_recurrent_actor
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")

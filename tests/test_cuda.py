@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_marl import MADDPG, RecMADDPG
-from sb3_marl.rec_maddpg.policies import StackedRecurrentCritics
+from sb3_marl.rec_maddpg.policies import StackedRecurrent
 from sb3_marl.zoo import checkpoint as ckpt
 
 pytestmark = pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device on this machine")
@@ -35,7 +35,7 @@ def test_rec_batched_critic_passes_equal_nn_lstm_on_cuda_in_float32():
     model = RecMADDPG("MlpLstm", "spread", device="cuda", **SMALL).learn(600)
     critics = model.policy.critics
     x = th.randn(len(critics), 16, 25, critics[0].encoder[0].in_features, device="cuda")
-    stacked = StackedRecurrentCritics(critics)
+    stacked = StackedRecurrent(critics)
     h, c = stacked.states(x)
     q_steps = stacked.step(x, h[:, :, :-1], c[:, :, :-1])
     with th.no_grad():

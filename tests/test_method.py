@@ -258,7 +258,12 @@ def rec_loop_losses(model, batch, compat: bool):
     """
     policy, spec = model.policy, model.agent_spec
     n, (_, b_size, length, _) = spec.n_agents, batch.obs.shape
+    recurrent_actor = policy.recurrent_actor
     critic_losses, actor_losses = [], []
+
+    def softmax(j, logits):
+        return th.cat([th.softmax(p, -1) for p in th.split(logits, spec.action_splits[j], -1)], -1)
+
     for i in range(n):
         critic, target = policy.critics[i], policy.critics_target[i]
         sq_err, q_sum, reg_sum = [], [], []
@@ -267,12 +272,31 @@ def rec_loop_losses(model, batch, compat: bool):
             ht, ct = target.h0[None], target.c0[None]  # the target along the real episode
             hn, cn = target.h0[None], target.c0[None]  # compat: the target along the next steps
             ha, ca = critic.h0[None].detach(), critic.c0[None].detach()  # compat: the actor-loss rerun
+            # recurrent actors: actor i along its own observations (with gradient through the episode), and every
+            # target actor j along agent i's view of o_j
+            if recurrent_actor:
+                actor = policy.actors[i]
+                hm, cm = actor.h0[None], actor.c0[None]
+                target_actor_states = [(net.h0[None], net.c0[None]) for net in policy.actors_target]
             for t in range(length):
                 valid = batch.mask[b, t, 0].item()
                 obs, act, nxt = batch.obs[i, b, t][None], batch.actions[i, b, t][None], batch.next_obs[i, b, t][None]
                 x = th.cat([obs, act], -1)
                 with th.no_grad():
-                    x_next = th.cat([nxt, loop_target_actions(model, i, nxt)], -1)
+                    if recurrent_actor:
+                        parts = []
+                        for j, net in enumerate(policy.actors_target):
+                            o_j, next_o_j = obs[:, policy.obs_slices[j]], nxt[:, policy.obs_slices[j]]
+                            _, hj, cj = lstm_step(net, o_j, *target_actor_states[j])
+                            target_actor_states[j] = (hj, cj)
+                            if model.use_agent_models and j != i:
+                                parts.append(softmax(j, policy.agent_model(i, j)(next_o_j)))
+                            else:
+                                parts.append(softmax(j, lstm_step(net, next_o_j, hj, cj)[0]))
+                        next_actions = th.cat(parts, -1)
+                    else:
+                        next_actions = loop_target_actions(model, i, nxt)
+                    x_next = th.cat([nxt, next_actions], -1)
                     if compat:
                         q_next, hn, cn = lstm_step(target, x_next, hn, cn)
                     else:
@@ -283,8 +307,11 @@ def rec_loop_losses(model, batch, compat: bool):
                 q, h, c = lstm_step(critic, x, h, c)
                 if valid or compat:
                     sq_err.append(((q - y) ** 2)[0, 0])
-                logits = policy.actors[i](obs[:, policy.obs_slices[i]])
-                own = th.cat([th.softmax(p, -1) for p in th.split(logits, spec.action_splits[i], -1)], -1)
+                if recurrent_actor:
+                    logits, hm, cm = lstm_step(actor, obs[:, policy.obs_slices[i]], hm, cm)
+                else:
+                    logits = policy.actors[i](obs[:, policy.obs_slices[i]])
+                own = softmax(i, logits)
                 sl = policy.act_slices[i]
                 branch = th.cat([obs, act[:, : sl.start], own, act[:, sl.stop :]], -1)
                 if compat:
@@ -302,9 +329,25 @@ def rec_loop_losses(model, batch, compat: bool):
     return critic_losses, actor_losses
 
 
-@pytest.mark.parametrize("compat", [False, True])
-def test_rec_maddpg_losses_and_gradients_equal_a_step_by_step_loop(compat):
-    model = trained(RecMADDPG, "reference", steps=250, thesis_code_compat=compat, **NOISE)
+@pytest.mark.parametrize(
+    "compat,recurrent_actor,use_agent_models",
+    [(False, False, True), (True, False, True), (False, True, True), (False, True, False)],
+    ids=["text", "thesis_code", "recurrent_actor", "recurrent_actor_no_models"],
+)
+def test_rec_maddpg_losses_and_gradients_equal_a_step_by_step_loop(compat, recurrent_actor, use_agent_models):
+    """Eq 3.3-3.6 batched against the loop of :func:`rec_loop_losses`; with recurrent actors also their
+    backpropagation through the whole episode and the target actors run along it (every agent's view of o_j
+    under noise, where the target actors replace the agent models)."""
+    policy_kwargs = dict(net_arch=[16, 16], lstm_hidden_size=16, recurrent_actor=recurrent_actor)
+    model = trained(
+        RecMADDPG,
+        "reference",
+        steps=250,
+        thesis_code_compat=compat,
+        use_agent_models=use_agent_models,
+        policy_kwargs=policy_kwargs,
+        **NOISE,
+    )
     buf = model.replay_buffer
     rows = np.flatnonzero(buf.lengths > 0)[:5]
     buf.lengths[rows[0]] = 3  # a short episode: the padding is exercised

@@ -214,7 +214,7 @@ def test_target_actions_equal_the_per_agent_loop(use_agent_models):
     model = _model("spread", use_agent_models=use_agent_models, other_obs_sigma=0.5)
     batch = model._sample_batch(16)
     policy = model.policy
-    batched = model._target_actions(batch.next_obs)
+    batched = model._target_actions(batch)
     for i in range(3):
         parts = []
         for j in range(3):

@@ -166,6 +166,9 @@ RESUME_CASES = {
     # an mpe2 original (general-sum), with both noises and agent models
     "maddpg": ["--task", "simple_adversary_v3", "--algo", "maddpg", *COMMON, *FAST_MADDPG]
     + ["other_act_tau:2", "other_obs_sigma:0.2", "use_agent_models:true"],
+    # 6 env copies: the checkpoints fall mid-episode, where the actors' hidden states must travel with them
+    "rec_maddpg_lstm_actor": ["--task", "reference", "--algo", "rec_maddpg_lstm_actor", *COMMON, "--n-envs", "6"]
+    + [*FAST[2:], "other_obs_sigma:0.3"],
 }
 
 
@@ -177,7 +180,12 @@ def _params(path):
     return [p.detach().clone() for p in MADDPG.load(path).policy.parameters()]
 
 
-@pytest.mark.parametrize("algo", ["rec_maddpg", "maddpg"])
+def _checkpointed(run_dir, step: int) -> bool:
+    """A checkpoint at ``step`` env steps or later is written (its state file comes last)."""
+    return any(int(p.name.split("_")[2]) >= step for p in run_dir.glob("rl_model_*_steps.state.pkl"))
+
+
+@pytest.mark.parametrize("algo", list(RESUME_CASES))
 def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path, algo):
     args = RESUME_CASES[algo]
     task = args[1]
@@ -185,7 +193,7 @@ def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path, algo):
     proc = subprocess.Popen(_cli(tmp_path, *args, "--run-name", "killed"))
     killed = tmp_path / "logs" / algo / "killed"
     deadline = time.time() + 240
-    while not (killed / "rl_model_2000_steps.state.pkl").exists() and proc.poll() is None and time.time() < deadline:
+    while not _checkpointed(killed, 2000) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -301,7 +309,8 @@ def test_unknown_algo_exits_2(capsys):
     with pytest.raises(SystemExit) as exc:
         train.main(["--task", "spread", "--algo", "ppo"])
     assert exc.value.code == 2
-    assert "invalid choice: 'ppo' (choose from 'rec_maddpg', 'maddpg')" in capsys.readouterr().err
+    choices = "'rec_maddpg', 'maddpg', 'rec_maddpg_lstm_actor'"
+    assert f"invalid choice: 'ppo' (choose from {choices})" in capsys.readouterr().err
 
 
 def test_yaml_errors_name_file_line_task_and_key(tmp_path, capsys):

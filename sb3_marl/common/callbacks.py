@@ -45,9 +45,11 @@ def evaluate_batch(model: Any, env: VecEnv, seed: int | None = None) -> dict[str
     finished = np.zeros(n, dtype=bool)
     returns, lengths, successes = np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n)
     agent_returns: list[np.ndarray | None] = [None] * n
+    state, episode_start = None, np.ones(n, dtype=bool)  # a recurrent policy's state (sb3-contrib's contract)
     while not finished.all():
-        actions, _ = model.predict(obs, deterministic=True)
+        actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
         obs, rewards, dones, infos = env.step(actions)
+        episode_start = dones
         running = ~finished
         returns[running] += rewards[running]
         lengths[running] += 1

@@ -231,7 +231,8 @@ class AgentModels:
                     continue
                 name_i, name_j = spec.names[i], spec.names[j]
                 stats[f"{name_i}/model_{name_j}/loss"] = losses[k].item()
-                if spec.action_kinds[j] != BOX:
+                # recurrent actors: the true policy needs j's history, which a transition batch lacks
+                if spec.action_kinds[j] != BOX and not policy.recurrent_actor:
                     split, dim = spec.action_splits[j], spec.action_dims[j]
                     true_logits = policy.actors[j](batch.obs[j][:, policy.obs_slices[j]])
                     stats[f"{name_i}/model_{name_j}/kl"] = (

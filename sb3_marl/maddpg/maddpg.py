@@ -15,6 +15,7 @@ once; ``tests/test_method.py`` checks every one against a plain per-agent loop.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -239,36 +240,44 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         """
         policy = self.policy
         with th.no_grad():
-            next_actions = self._target_actions(batch.next_obs)
+            next_actions = self._target_actions(batch)
             q_next = self._target_q_next(batch, policy.critic_inputs_all(batch.next_obs, next_actions))
             rewards = batch.rewards.movedim(-1, 0).unsqueeze(-1)  # each agent's own reward
             return rewards + self.gamma * (1.0 - batch.terminated) * q_next
 
-    def _target_actions(self, next_obs_views: th.Tensor) -> th.Tensor:
+    def _target_actions(self, batch: MultiAgentSamples) -> th.Tensor:
         """Every agent's joint next action (eq 2.26 / 2.28): its own target actor on its own next observation,
         and for every other agent j its model of j (with agent models) or j's target actor, both on agent i's view
         of o_j; softmax probabilities (deterministic), as in the thesis code.
 
-        :param next_obs_views: ``(n, ..., joint_obs)``, agent i's view first
+        :param batch: its ``next_obs`` ``(n, ..., joint_obs)``, agent i's view first
         :return: ``(n, ..., joint_action)``
         """
         policy = self.policy
         n = self.agent_spec.n_agents
+        next_obs_views = batch.next_obs
         if self.use_agent_models and policy.agent_models is not None:
             # own target actor on its own observation, the models for the others: (n_j, n_i, ..., act_max)
-            own = policy.actors_target(policy.own_obs(next_obs_views))
+            own = self._target_actor_logits(batch, policy.own_obs)
             models = policy.agent_models(policy.model_obs(next_obs_views))
             logits = own.new_empty((n, *own.shape))
             logits[policy._own_index, policy._own_index] = own
             logits[policy._model_agent, policy._model_view] = models
         elif self.observation_model.obs_noise:
             # target actor j on view i's o_j for every (j, i)
-            logits = policy.actors_target(policy.all_views_obs(next_obs_views))
+            logits = self._target_actor_logits(batch, policy.all_views_obs)
         else:
             # every view holds the exact observations: each target actor once, its action the same in all views
-            own = policy.actors_target(policy.own_obs(next_obs_views))
+            own = self._target_actor_logits(batch, policy.own_obs)
             return policy.joint_actions(own).unsqueeze(0).expand(n, *next_obs_views.shape[1:-1], -1)
         return policy.joint_actions(logits)
+
+    def _target_actor_logits(
+        self, batch: MultiAgentSamples, actor_inputs: Callable[[th.Tensor], th.Tensor]
+    ) -> th.Tensor:
+        """The target actors' logits at the next steps, on the inputs ``actor_inputs`` picks from the views of the
+        next observations (:meth:`MADDPGPolicy.own_obs` or :meth:`MADDPGPolicy.all_views_obs`)."""
+        return self.policy.actors_target(actor_inputs(batch.next_obs))
 
     def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Eq 2.25 (3.4-3.5), summed over agents (each critic's gradient comes only from its own term).
@@ -283,7 +292,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
         """Eq 2.24 (3.6) as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits^2)``, a_-i from agent i's view."""
         policy = self.policy
-        logits = policy.actors(policy.own_obs(batch.obs))
+        logits = self._actor_logits(batch)
         branch = policy.with_own_actions(batch.actions, policy.joint_actions(logits))
         q = self._q_own_action(batch, policy.critic_inputs_all(batch.obs, branch))
         losses = -self._batch_mean(q, batch, self._loss_padding("actor_q")) + self.actor_logit_reg * self._batch_mean(
@@ -291,8 +300,12 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         )
         return losses.sum(), losses
 
-    # -- the critic along a batch: feedforward here; RecMADDPG runs its recurrent critics along episodes -----
+    # -- the networks along a batch: feedforward here; RecMADDPG runs its recurrent nets along episodes -------
     # All agents at once: inputs and outputs carry the agents on their first axis (agent i's view).
+    def _actor_logits(self, batch: MultiAgentSamples) -> th.Tensor:
+        """Every agent's actor on its own stored observations (with gradient): ``(n, ..., act_max)``."""
+        return self.policy.actors(self.policy.own_obs(batch.obs))
+
     def _q_stored(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
         """``Q_i(o, a)`` of the stored data in every agent's view (``inputs`` ``(n, ..., in)``) -> ``(n, ..., 1)``."""
         return self.policy.critics(inputs)

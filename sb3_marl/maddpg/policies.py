@@ -69,6 +69,9 @@ class MADDPGPolicy(BasePolicy):
     :param activation_fn: activation of the hidden layers
     """
 
+    #: whether the actors act on their history (Rec-MADDPG's ``recurrent_actor``); MLP actors here
+    recurrent_actor: bool = False
+
     def __init__(
         self,
         observation_space: spaces.Space,

@@ -25,6 +25,15 @@ from sb3_marl.rec_maddpg import RecMADDPG
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hyperparams")
 #: the one algorithm registry (rl_zoo3's ``ALGOS``): zoo name -> class; TensorBoard runs take the class name
 ALGOS: dict[str, type[MADDPG]] = {"rec_maddpg": RecMADDPG, "maddpg": MADDPG}
+#: variants: a name of their own for an algorithm of ALGOS with some hyperparameters set (``--algo`` and sweeps
+#: take the name; the runs sit under it in log folders, sweeps and reports, beside the algorithms)
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "rec_maddpg_lstm_actor": ("rec_maddpg", {"policy_kwargs": {"recurrent_actor": True}}),
+}
+#: every name ``--algo`` accepts
+ALGO_NAMES = (*ALGOS, *VARIANTS)
+#: policy_kwargs only Rec-MADDPG's policy takes
+RECURRENT_POLICY_KWARGS = ("lstm_hidden_size", "recurrent_actor")
 
 #: keys of a task's entry that are not constructor arguments
 RUN_KEYS: dict[str, tuple[type, ...]] = {
@@ -43,11 +52,44 @@ POLICY_KWARGS: dict[str, tuple[type, ...]] = {
     "activation_fn": (str,),
     "box_noise_std": (int, float),
     "lstm_hidden_size": (int,),
+    "recurrent_actor": (bool,),
 }
 
 
 class ConfigError(ValueError):
     """A bad hyperparameter file or override; the message names the file, the task and the key."""
+
+
+def resolve_algo(name: str) -> tuple[str, dict[str, Any]]:
+    """An ``--algo`` name -> the algorithm of :data:`ALGOS` and the hyperparameters its variant sets."""
+    if name in VARIANTS:
+        algo, params = VARIANTS[name]
+        return algo, {k: dict(v) if isinstance(v, dict) else v for k, v in params.items()}
+    if name in ALGOS:
+        return name, {}
+    raise ConfigError(f"unknown algo {name!r}; accepted: {', '.join(ALGO_NAMES)}")
+
+
+def algo_label(algo: str, hyperparams: dict[str, Any]) -> str:
+    """The name a run goes by (its log folder, sweep and report rows): the variant whose hyperparameters it has,
+    else the algorithm's."""
+    policy_kwargs = hyperparams.get("policy_kwargs") or {}
+    for name, (base, params) in VARIANTS.items():
+        wanted = params.get("policy_kwargs", {})
+        if base == algo and all(policy_kwargs.get(k) == v for k, v in wanted.items()):
+            return name
+    return algo
+
+
+def check_algo_hyperparams(algo: str, hyperparams: dict[str, Any], where: str) -> None:
+    """Hyperparameters that the algorithm's policy does not take, named with the one that does."""
+    if algo == "rec_maddpg":
+        return
+    given = [k for k in RECURRENT_POLICY_KWARGS if k in (hyperparams.get("policy_kwargs") or {})]
+    if given:
+        raise ConfigError(
+            f"{where}: policy_kwargs {', '.join(given)} belong to rec_maddpg's recurrent policy; {algo} has none"
+        )
 
 
 def default_config_file(algo: str) -> str:

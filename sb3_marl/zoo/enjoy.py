@@ -16,7 +16,7 @@ import yaml
 
 from sb3_marl.envs import MultiAgentEnv, known_tasks, make_parallel_env, unknown_task_message
 from sb3_marl.envs.wrappers import parallel_env_wrapper
-from sb3_marl.zoo.config import ALGOS
+from sb3_marl.zoo.config import ALGO_NAMES, ALGOS
 from sb3_marl.zoo.train import RUN_FILE, UserError
 
 
@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_marl.zoo.enjoy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--algo", default="rec_maddpg", choices=ALGOS)
+    parser.add_argument("--algo", default="rec_maddpg", choices=ALGO_NAMES, help="its runs' folder in --log-folder")
     parser.add_argument("--task", default=None)
     parser.add_argument("-f", "--log-folder", default="logs")
     parser.add_argument("--exp-id", type=int, default=0, help="run number N of <task>_<N> (0: the latest)")
@@ -115,8 +115,9 @@ def enjoy(args: argparse.Namespace) -> int:
         if args.gif is not None:
             frames.append(env.render())
         total, done, info = 0.0, False, {}
+        state = None  # a recurrent policy's state, from its initial one at every episode
         while not done:
-            action, _ = model.predict(obs, deterministic=not args.stochastic)
+            action, state = model.predict(obs, state=state, deterministic=not args.stochastic)
             obs, reward, terminated, truncated, info = env.step(action)
             total += reward
             done = terminated or truncated

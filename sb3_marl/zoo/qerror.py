@@ -34,10 +34,12 @@ def collect_episodes(model: Any, env: Any) -> list[dict[str, np.ndarray]]:
     obs = env.reset()
     finished = np.zeros(n, dtype=bool)
     episodes = [{"obs": [], "actions": [], "rewards": [], "terminated": []} for _ in range(n)]
+    state, episode_start = None, np.ones(n, dtype=bool)  # a recurrent policy's state (sb3-contrib's contract)
     while not finished.all():
         joint = np.concatenate([obs[name] for name in spec.names], axis=-1)
-        actions, _ = model.predict(obs, deterministic=True)
+        actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
         obs, _, dones, infos = env.step(actions)
+        episode_start = dones
         for k in np.flatnonzero(~finished):
             ep = episodes[k]
             ep["obs"].append(joint[k])

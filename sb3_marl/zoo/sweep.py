@@ -36,7 +36,7 @@ import yaml
 
 from sb3_marl.envs import known_tasks, unknown_task_message
 from sb3_marl.envs.vec_env import BACKENDS
-from sb3_marl.zoo.config import ALGOS
+from sb3_marl.zoo.config import ALGO_NAMES
 from sb3_marl.zoo.train import RUN_FILE
 
 RESULTS_FILE = "sweep_results.csv"
@@ -187,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--grid", default=None, metavar="FILE", help="YAML grid (its keys replace the flags)")
     parser.add_argument("--tasks", default="speaker_listener")
-    parser.add_argument("--algos", default="maddpg,rec_maddpg")
+    parser.add_argument("--algos", default="maddpg,rec_maddpg", help=f"of {', '.join(ALGO_NAMES)}")
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--seeds", default=None, help="comma-separated seeds, e.g. 0,1,2")
     seeds.add_argument("--n-seeds", type=int, default=None, help="seeds 0..N-1")
@@ -297,8 +297,8 @@ def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser) -> list[
         if task not in known_tasks():
             parser.error(unknown_task_message(task))
     for algo in algos:
-        if algo not in ALGOS:
-            parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGOS)}")
+        if algo not in ALGO_NAMES:
+            parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGO_NAMES)}")
     if spec.n_seeds is not None:
         if not isinstance(spec.n_seeds, int) or spec.n_seeds < 1:
             parser.error(f"--n-seeds must be >= 1, got {spec.n_seeds}")

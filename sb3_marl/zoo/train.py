@@ -31,12 +31,16 @@ from sb3_marl.envs.batched import BatchedParticleVecEnv
 from sb3_marl.envs.vec_env import BACKENDS
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.config import (
+    ALGO_NAMES,
     ALGOS,
     RUN_KEYS,
     ConfigError,
+    algo_label,
+    check_algo_hyperparams,
     constructor_types,
     default_config_file,
     parse_key_values,
+    resolve_algo,
     task_hyperparams,
     validate_hyperparams,
 )
@@ -56,7 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m sb3_marl.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--task", help="a thesis task (speaker_listener, reference, spread) or an mpe2 module name")
-    parser.add_argument("--algo", default="rec_maddpg", choices=ALGOS, help="algorithm (default: rec_maddpg)")
+    parser.add_argument(
+        "--algo",
+        default="rec_maddpg",
+        choices=ALGO_NAMES,
+        help="algorithm (default: rec_maddpg); rec_maddpg_lstm_actor: rec_maddpg with recurrent actors",
+    )
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="env steps (default: the YAML's)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (default: drawn and recorded)")
     parser.add_argument("--other-obs-sigma", type=float, default=None, help="std of the noise on others' obs")
@@ -115,6 +124,19 @@ def next_run_id(folder: str, task: str) -> int:
     return best + 1
 
 
+def tensorboard_name(algo: str, label: str) -> str:
+    """TensorBoard runs take the class name, as SB3's do (``RecMADDPG``), with a variant's suffix
+    (``RecMADDPG_lstm_actor``)."""
+    name = ALGOS[algo].__name__
+    return name if label == algo else f"{name}{label.removeprefix(algo)}"
+
+
+def display_name(run: dict[str, Any]) -> str:
+    """``RecMADDPG``, or for a variant ``RecMADDPG (rec_maddpg_lstm_actor)``."""
+    name, label = ALGOS[run["algo"]].__name__, run.get("label", run["algo"])
+    return name if label == run["algo"] else f"{name} ({label})"
+
+
 def next_tensorboard_dir(path: str) -> str:
     """``<ALGO>_<N>`` -> the first free ``<ALGO>_<N>_restart<k>`` beside it."""
     base = path.split("_restart")[0]
@@ -169,9 +191,14 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         raise UserError(f"--threads must be >= 1, got {args.threads}")
     if args.log_interval < 1:
         raise UserError(f"--log-interval must be >= 1 env step, got {args.log_interval}")
-    conf_file = args.conf_file or default_config_file(args.algo)
+    algo, variant = resolve_algo(args.algo)
+    conf_file = args.conf_file or default_config_file(algo)
     hyperparams = task_hyperparams(conf_file, args.task)
     hyperparams.update(validate_hyperparams(parse_key_values(args.hyperparams, "-params"), "-params"))
+    # a variant's settings last, its policy_kwargs merged into the others (it adds to them, replacing none)
+    for key, value in validate_hyperparams(variant, f"--algo {args.algo}").items():
+        hyperparams[key] = {**hyperparams.get(key, {}), **value} if key == "policy_kwargs" else value
+    check_algo_hyperparams(algo, hyperparams, "hyperparameters")
     if args.other_obs_sigma is not None:
         hyperparams["other_obs_sigma"] = args.other_obs_sigma
     if args.other_act_tau is not None:
@@ -192,7 +219,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
 
-    algo_folder = os.path.join(args.log_folder, args.algo)
+    label = algo_label(algo, hyperparams)
+    algo_folder = os.path.join(args.log_folder, label)
     if args.run_name:
         if os.sep in args.run_name or args.run_name in (".", ".."):
             raise UserError(f"--run-name must be a plain folder name, got {args.run_name!r}")
@@ -207,7 +235,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     tb_root = args.tensorboard_log or os.path.join(args.log_folder, "tensorboard")
     return {
         "run_dir": os.path.join(algo_folder, name),
-        "algo": args.algo,
+        "algo": algo,
+        "label": label,
         "task": args.task,
         "seed": seed,
         "hyperparams": hyperparams,
@@ -215,7 +244,7 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "eval_freq": args.eval_freq,
         "eval_episodes": args.eval_episodes,
         "save_freq": args.save_freq,
-        "tensorboard_dir": os.path.join(tb_root, args.task, f"{ALGOS[args.algo].__name__}_{run_id}"),
+        "tensorboard_dir": os.path.join(tb_root, args.task, f"{tensorboard_name(algo, label)}_{run_id}"),
         "tensorboard_root": tb_root,
         "trained_agent": args.trained_agent,
         "device": args.device or "cpu",
@@ -379,7 +408,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         callbacks.append(progress)
 
     if args.verbose >= 1:
-        print(f"{ALGOS[algo].__name__} on {task}: {total:,} env steps, {n_envs} env copies, seed {run['seed']}")
+        print(f"{display_name(run)} on {task}: {total:,} env steps, {n_envs} env copies, seed {run['seed']}")
         print(f"Logs: {run_dir}")
         print(f"TensorBoard: tensorboard --logdir {run['tensorboard_root']}")
         print(f"Env: {env_backend_line(env, backend, hp.get('env_wrapper'))}; device: {model.device}")
@@ -427,7 +456,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     save_run_file(run)
     wall = time.time() - start
     if args.verbose >= 0:
-        print(f"Finished {ALGOS[algo].__name__} on {task} after {model.num_timesteps:,} env steps in {wall:.0f} s")
+        print(f"Finished {display_name(run)} on {task} after {model.num_timesteps:,} env steps in {wall:.0f} s")
         if eval_cb is not None and eval_cb.evaluations_timesteps:
             print(
                 f"  final evaluation: success rate {eval_cb.last_success_rate:.2f}, "
