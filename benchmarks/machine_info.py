@@ -11,7 +11,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def machine() -> dict[str, Any]:
-    """CPU model, cores, OS, Python, torch and numpy versions."""
+    """CPU model, cores, OS, Python, torch and numpy versions, and the GPUs' names where CUDA is available."""
     import numpy as np
     import torch as th
 
@@ -21,7 +21,7 @@ def machine() -> dict[str, Any]:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
     except OSError:
         pass
-    return {
+    info = {
         "cpu": cpu or platform.processor(),
         "cores": os.cpu_count(),
         "platform": platform.platform(),
@@ -29,6 +29,9 @@ def machine() -> dict[str, Any]:
         "torch": th.__version__,
         "numpy": np.__version__,
     }
+    if th.cuda.is_available():  # the GPUs a --device cuda figure ran on
+        info["gpus"] = [th.cuda.get_device_name(i) for i in range(th.cuda.device_count())]
+    return info
 
 
 def machine_line() -> str:

@@ -1,7 +1,7 @@
 """Speed of the batched paths against the reference paths, in one run so that the ratios hold (issue 7).
 
     python benchmarks/throughput.py all [--threads 1] [--steps 1500000]
-    python benchmarks/throughput.py env | run | updates | rec-floor | denormals | compile | recurrent-actor
+    python benchmarks/throughput.py env | run | updates | rec-floor | denormals | compile | recurrent-actor | sampling
 
 1. ``env``: env steps/s of one mpe2 env (``make_vec_env(backend="mpe2")``: our adapter around the thesis task on
    mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
@@ -20,9 +20,13 @@
    on, the two models in one process, timed in alternated blocks (medians), and the compilation's cost.
 7. ``recurrent-actor``: ms per Rec-MADDPG update round and per exploration step with MLP and with recurrent actors
    (``policy_kwargs=dict(recurrent_actor=True)``), thesis settings with agent models, alternated in one process.
+8. ``sampling``: ms per batch drawn from the replay and per update round (spread, obs noise, agent models).
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
+
+``--device cuda`` runs the updates, rec-floor, compile, recurrent-actor and sampling sections on a GPU (each timer waits
+for the GPU's queued work); the results' ``machine`` then names the GPUs, and each section records its device.
 
 Results go to benchmarks/results/throughput.json, or the file ``--results`` names (one file per machine: each
 section is replaced when it is rerun, except the timed runs, whose rows replace only those of the same settings;
@@ -61,7 +65,15 @@ NAIVE_REF = "2f48c93"
 PROGRESS_STEPS = 50_000
 #: sections that need an input (a checkpoint) and so are not part of ``all``
 NOT_IN_ALL = ("denormals", "compile")
-SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor")
+SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor", "sampling")
+
+
+def synchronize(device: str) -> None:
+    """Wait for a GPU's queued work, so that a timer reads what ran (nothing to wait for on the CPU)."""
+    if device.startswith("cuda"):
+        import torch as th
+
+        th.cuda.synchronize()
 
 
 def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
@@ -322,6 +334,8 @@ UPDATE_SNIPPET = r"""
 import json, sys, time
 import torch as th
 th.set_num_threads(int(sys.argv[1]))
+device = sys.argv[4] if len(sys.argv) > 4 else "cpu"
+sync = th.cuda.synchronize if device.startswith("cuda") else (lambda: None)
 from sb3_marl import MADDPG, RecMADDPG
 try:
     from sb3_marl.common.utils import keep_freed_memory
@@ -331,27 +345,30 @@ except ImportError:  # code from before it existed
 rows = []
 for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
     for task in sys.argv[2].split(","):
-        model = cls(policy, task, seed=0, use_agent_models=True, device="cpu")
+        model = cls(policy, task, seed=0, use_agent_models=True, device=device)
         model.learn(model.learning_starts)
         model.train(1, model.batch_size)
         repeats = int(sys.argv[3])
+        sync()
         start = time.perf_counter()
         for _ in range(repeats):
             model.train(1, model.batch_size)
+        sync()
         total = (time.perf_counter() - start) / repeats * 1000
         start = time.perf_counter()
         for _ in range(repeats):
             model._train_agent_models()
+        sync()
         models = (time.perf_counter() - start) / repeats * 1000
         rows.append({"algo": cls.__name__, "task": task, "round_ms": total, "agent_models_ms": models})
 print(json.dumps(rows))
 """
 
 
-def update_costs(tree: str, threads: int, tasks: str, repeats: int) -> list[dict[str, Any]]:
+def update_costs(tree: str, threads: int, tasks: str, repeats: int, device: str = "cpu") -> list[dict[str, Any]]:
     env = dict(os.environ, PYTHONPATH=tree)
     out = subprocess.run(
-        [sys.executable, "-c", UPDATE_SNIPPET, str(threads), tasks, str(repeats)],
+        [sys.executable, "-c", UPDATE_SNIPPET, str(threads), tasks, str(repeats), device],
         capture_output=True,
         text=True,
         env=env,
@@ -372,10 +389,10 @@ def bench_updates(args: argparse.Namespace) -> dict[str, Any]:
             capture_output=True,
         )
         try:
-            naive = update_costs(naive_tree, args.threads, ",".join(TASKS), args.repeats)
+            naive = update_costs(naive_tree, args.threads, ",".join(TASKS), args.repeats, args.device)
         finally:
             subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", naive_tree], check=False)
-    batched = update_costs(ROOT, args.threads, ",".join(TASKS), args.repeats)
+    batched = update_costs(ROOT, args.threads, ",".join(TASKS), args.repeats, args.device)
     rows = []
     print(
         "| algo | task | naive round (ms) | batched round (ms) | speedup | naive agent models (ms) | "
@@ -401,6 +418,7 @@ def bench_updates(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "naive_ref": args.naive_ref,
         "threads": args.threads,
+        "device": args.device,
         "repeats": args.repeats,
         "note": "one round = agent models (20 steps x 64) + critic and actor steps of all agents + targets",
         "rows": rows,
@@ -421,7 +439,7 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     print("| task | floor: LSTM passes (ms) | whole round (ms) | round / floor |")
     print("|---|---:|---:|---:|")
     for task in TASKS:
-        model = RecMADDPG("MlpLstm", task, seed=0, device="cpu")
+        model = RecMADDPG("MlpLstm", task, seed=0, device=args.device)
         model.learn(model.learning_starts)
         batch = model._sample_batch(model.batch_size)
         policy = model.policy
@@ -442,15 +460,23 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
             fn()
         timings = {}
         for name, fn in (("floor", floor), ("round", whole)):
+            synchronize(args.device)
             start = time.perf_counter()
             for _ in range(args.repeats):
                 fn()
+            synchronize(args.device)
             timings[name] = (time.perf_counter() - start) / args.repeats * 1000
         row = {"task": task, "floor_ms": timings["floor"], "round_ms": timings["round"]}
         row["ratio"] = row["round_ms"] / row["floor_ms"]
         rows.append(row)
         print(f"| {task} | {row['floor_ms']:.1f} | {row['round_ms']:.1f} | {row['ratio']:.2f} |", flush=True)
-    return {"threads": args.threads, "repeats": args.repeats, "batch_episodes": 256, "rows": rows}
+    return {
+        "threads": args.threads,
+        "device": args.device,
+        "repeats": args.repeats,
+        "batch_episodes": 256,
+        "rows": rows,
+    }
 
 
 # -- 5. denormal floats: a trained model against a new one, with and without flushing them --------------------
@@ -542,22 +568,26 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
             models, compile_s = {}, 0.0
             for compiled in (False, True):
                 hp["compile_agent_models"] = compiled
-                model = cls(policy, task, n_envs=n_envs, seed=0, device="cpu", **hp)
+                model = cls(policy, task, n_envs=n_envs, seed=0, device=args.device, **hp)
                 model.learn(model.learning_starts)
                 start = time.perf_counter()
                 model.train(1, model.batch_size)  # the first round compiles
                 if compiled:
                     compile_s = time.perf_counter() - start
-                    assert model._compile_fallback is None, model._compile_fallback
+                    if model._compile_fallback is not None:  # e.g. on a GPU: the "compiled" column runs eagerly
+                        print(f"({cls.__name__} {task}: {model._compile_fallback})")
                 models[compiled] = model
             times: dict[tuple[bool, str], list[float]] = {}
             for _ in range(args.repeats):
                 for compiled, model in models.items():
+                    synchronize(args.device)
                     start = time.perf_counter()
                     model.train(1, model.batch_size)
+                    synchronize(args.device)
                     times.setdefault((compiled, "round"), []).append(time.perf_counter() - start)
                     start = time.perf_counter()
                     model._train_agent_models()
+                    synchronize(args.device)
                     times.setdefault((compiled, "models"), []).append(time.perf_counter() - start)
             med = {key: 1000 * float(np.median(v)) for key, v in times.items()}
             row = {
@@ -576,7 +606,7 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
                 flush=True,
             )
     note = "medians of alternated rounds; agent models = one round of model_gradient_steps (20) steps of 64"
-    return {"threads": args.threads, "repeats": args.repeats, "note": note, "rows": rows}
+    return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "note": note, "rows": rows}
 
 
 # -- 7. recurrent actors (issue 22): their cost beside Rec-MADDPG's ---------------------------------------------
@@ -596,15 +626,17 @@ def bench_recurrent_actor(args: argparse.Namespace) -> dict[str, Any]:
         models = {}
         for recurrent in (False, True):
             kwargs = {**hp, "policy_kwargs": {**hp.get("policy_kwargs", {}), "recurrent_actor": recurrent}}
-            model = RecMADDPG(policy, task, n_envs=n_envs, seed=0, device="cpu", **kwargs)
+            model = RecMADDPG(policy, task, n_envs=n_envs, seed=0, device=args.device, **kwargs)
             model.learn(model.learning_starts)
             model.train(1, model.batch_size)  # warm-up
             models[recurrent] = model
         times: dict[tuple[bool, str], list[float]] = {}
         for _ in range(args.repeats):
             for recurrent, model in models.items():
+                synchronize(args.device)
                 start = time.perf_counter()
                 model.train(1, model.batch_size)
+                synchronize(args.device)
                 times.setdefault((recurrent, "round"), []).append(time.perf_counter() - start)
                 start = time.perf_counter()
                 for _ in range(25):
@@ -627,13 +659,54 @@ def bench_recurrent_actor(args: argparse.Namespace) -> dict[str, Any]:
             flush=True,
         )
     note = "medians of alternated rounds (256 episodes, agent models on); act = one exploration step of all copies"
-    return {"threads": args.threads, "repeats": args.repeats, "note": note, "rows": rows}
+    return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "note": note, "rows": rows}
+
+
+# -- 8. drawing batches (issue 23): the views built where the model is ------------------------------------------
+def bench_sampling(args: argparse.Namespace) -> dict[str, Any]:
+    """ms per batch drawn from the replay (MADDPG: 1024 transitions; Rec-MADDPG: 256 episodes; both: a round's 20
+    agent-model batches of 64) and per update round, spread with obs noise 0.6 and agent models, thesis settings."""
+    import torch as th
+
+    from sb3_marl import MADDPG, RecMADDPG
+
+    th.set_num_threads(args.threads)
+    rows = []
+    print("| algo | main batch (ms) | 20 agent-model batches (ms) | update round (ms) |")
+    print("|---|---:|---:|---:|")
+    for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
+        model = cls(policy, "spread", seed=0, use_agent_models=True, other_obs_sigma=0.6, device=args.device)
+        model.learn(model.learning_starts)
+        buf = model.replay_buffer
+        main_batch = buf.sample if cls is MADDPG else buf.sample_episodes
+        parts = {
+            "main_ms": lambda draw=main_batch, size=model.batch_size: draw(size),
+            "models_ms": lambda buf=buf: buf.sample_recent_batches(20, 64, 5000),
+            "round_ms": lambda model=model: model.train(1, model.batch_size),
+        }
+        row: dict[str, Any] = {"algo": cls.__name__}
+        for key, fn in parts.items():
+            fn()
+            times = []
+            for _ in range(max(args.repeats, 3)):
+                synchronize(args.device)
+                start = time.perf_counter()
+                fn()
+                synchronize(args.device)
+                times.append(time.perf_counter() - start)
+            row[key] = 1000 * float(np.median(times))
+        rows.append(row)
+        print(f"| {row['algo']} | {row['main_ms']:.2f} | {row['models_ms']:.2f} | {row['round_ms']:.1f} |", flush=True)
+    return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "rows": rows}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=[*SECTIONS, "all", "_run"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument(
+        "--device", default="cpu", help="torch device of updates, rec-floor, compile, recurrent-actor (e.g. cuda)"
+    )
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds per env measurement")
     parser.add_argument("--steps", type=int, default=1_500_000, help="env steps of each timed run")
     parser.add_argument("--n-envs", type=int, default=None, help="env copies of the timed runs (default: YAML's)")
@@ -675,6 +748,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["denormals"] = bench_denormals
     sections["compile"] = bench_compile
     sections["recurrent-actor"] = bench_recurrent_actor
+    sections["sampling"] = bench_sampling
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import numpy as np
 import pytest
 import torch as th
@@ -55,3 +61,46 @@ def test_checkpoints_restore_the_cuda_generators():
     first = th.randn(5, device="cuda")
     ckpt.restore_rng(state)
     assert th.equal(th.randn(5, device="cuda"), first)
+
+
+def test_batches_built_on_cuda_equal_the_ones_built_on_the_cpu():
+    """The views, masks and padding are built on the device from the joint arrays: the same values there."""
+    model = RecMADDPG("MlpLstm", "speaker_listener", device="cpu", other_obs_sigma=0.5, other_act_tau=2.0, **SMALL)
+    model.learn(300)
+    buf = model.replay_buffer
+    rows, steps = np.flatnonzero(buf.lengths > 0)[:4], np.array([0, 2, 4, 1])
+    on_cpu = (buf.episodes(rows), buf.transitions(rows, steps))
+    buf.device = th.device("cuda")
+    on_cuda = (buf.episodes(rows), buf.transitions(rows, steps))
+    for cpu_batch, cuda_batch in zip(on_cpu, on_cuda):
+        for a, b in zip(cpu_batch, cuda_batch):
+            if a is not None:
+                assert b.device.type == "cuda" and th.equal(a, b.cpu())
+
+
+def test_resume_on_cuda_with_deterministic_kernels_gives_the_results_of_a_straight_run(tmp_path):
+    """Exact continuation on a GPU: the CUDA generators travel with the checkpoints, and deterministic kernels
+    (``torch.use_deterministic_algorithms(True)``, ``CUBLAS_WORKSPACE_CONFIG=:4096:8``) make the rest repeatable."""
+    wrapper = (
+        "import sys, torch; torch.use_deterministic_algorithms(True); "
+        "from sb3_marl.zoo.train import main; sys.exit(main(sys.argv[1:]))"
+    )
+    env = dict(os.environ, CUBLAS_WORKSPACE_CONFIG=":4096:8")
+    logs = tmp_path / "logs"
+    args = "--task reference --algo rec_maddpg -n 4000 --seed 3 --eval-freq 1000 --eval-episodes 4 --save-freq 1000"
+    args += " -v 0 --device cuda --n-envs 8 -params learning_starts:300 batch_size:8 model_gradient_steps:2"
+    cmd = [sys.executable, "-c", wrapper, "-f", str(logs), *args.split()]
+    subprocess.run([*cmd, "--run-name", "straight"], check=True, timeout=600, env=env)
+    proc = subprocess.Popen([*cmd, "--run-name", "killed"], env=env)
+    killed = logs / "rec_maddpg" / "killed"
+    deadline = time.time() + 600
+    while not (killed / "rl_model_2000_steps.state.pkl").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "reference.zip").exists(), "the run finished before it could be killed"
+    resume = [sys.executable, "-c", wrapper, "--resume", str(killed)]
+    subprocess.run(resume, check=True, timeout=600, env=env)
+    a, b = np.load(logs / "rec_maddpg" / "straight" / "evaluations.npz"), np.load(killed / "evaluations.npz")
+    for key in ("timesteps", "results", "ep_lengths", "successes"):
+        np.testing.assert_array_equal(a[key], b[key])

@@ -344,3 +344,38 @@ def test_cudnn_lstm_precision_is_float32_inside_the_critics_pass_and_restored_af
     assert rnn.fp32_precision == before
     with _float32_cudnn_rnn(False):  # on the CPU nothing is touched
         assert rnn.fp32_precision == before
+
+
+def test_views_masks_and_padding_built_on_the_device_equal_a_numpy_reference():
+    """Each agent's view of a batch (built from the joint arrays where the model is) against numpy by index arrays:
+    the others' observation columns plus the viewer's stored noise, the others' actions replaced by the viewer's
+    observed ones, own entries exact, padded steps zero; for episodes (agents of unequal sizes) and transitions."""
+    model = RecMADDPG("MlpLstm", "speaker_listener", n_envs=3, other_obs_sigma=0.5, other_act_tau=2.0, seed=1)
+    model.learn(140)
+    buf, om, n = model.replay_buffer, model.observation_model, model.agent_spec.n_agents
+    rows = np.flatnonzero(buf.lengths > 0)[:4]
+    buf.lengths[rows[1]] = 6  # a short episode: padding
+    batch = buf.episodes(rows)
+    length = int(buf.lengths[rows].max())
+    mask = np.arange(length)[None, :] < buf.lengths[rows][:, None]
+    obs = np.repeat(buf.observations[rows, : length + 1][None], n, axis=0)
+    actions = np.repeat(buf.actions[rows, :length][None], n, axis=0)
+    for i in range(n):
+        obs[i][..., om.others_obs_idx[i]] += buf.obs_noise[i][rows, : length + 1].astype(np.float32)
+        actions[i][..., om.others_act_idx[i]] = buf.observed_actions[i][rows, :length].astype(np.float32)
+    pad = ~mask[None, :, :, None]
+    np.testing.assert_array_equal(batch.obs.numpy(), np.where(pad, 0, obs[:, :, :length]))
+    np.testing.assert_array_equal(batch.next_obs.numpy(), np.where(pad, 0, obs[:, :, 1:]))
+    np.testing.assert_array_equal(batch.actions.numpy(), np.where(pad, 0, actions))
+    np.testing.assert_array_equal(batch.rewards.numpy(), np.where(pad[0], 0, buf.rewards[rows, :length]))
+    np.testing.assert_array_equal(batch.mask.numpy()[..., 0], mask.astype(np.float32))
+    steps = np.array([0, 3, 5, 1])
+    one = buf.transitions(rows, steps)
+    for i in range(n):
+        want = buf.observations[rows, steps + 1].copy()
+        want[:, om.others_obs_idx[i]] += buf.obs_noise[i][rows, steps + 1].astype(np.float32)
+        np.testing.assert_array_equal(one.next_obs[i].numpy(), want)
+        want = buf.actions[rows, steps].copy()
+        want[:, om.others_act_idx[i]] = buf.observed_actions[i][rows, steps].astype(np.float32)
+        np.testing.assert_array_equal(one.actions[i].numpy(), want)
+    assert batch.obs.is_contiguous() and one.rewards.is_contiguous()

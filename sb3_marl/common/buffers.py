@@ -309,71 +309,130 @@ class MultiAgentReplayBuffer(BaseBuffer):
         rows = stored[self.rng.integers(0, len(stored), size=batch_size)]
         return self.episodes(rows, self.max_episode_steps if pad_to_max else None)
 
-    def _obs_views(self, obs: np.ndarray, noise_of: Any, redraw: bool) -> np.ndarray:
-        """``(n, *obs.shape)``: every agent's view of ``obs``; ``noise_of(i)`` gives viewer i's stored noise."""
-        n, model = self.spec.n_agents, self.model
-        views = np.repeat(obs[None], n, axis=0)
-        for i in range(n):
-            idx = model.others_obs_idx[i]
+    # Only the joint arrays and each viewer's noise leave the host; every agent's view of them, the masks and the
+    # padding are built where the model is (n times less to copy to a GPU than the views themselves).
+    def _obs_overlays(self, obs: np.ndarray, noise_of: Any, redraw: bool) -> list[np.ndarray | None]:
+        """Per viewer i, the noise on the others' entries of ``obs`` ``(..., joint_obs)``: stored (``noise_of(i)``),
+        drawn now (the thesis code's ``redraw``), or None (exact)."""
+        model, lead = self.model, obs.shape[:-1]
+        overlays: list[np.ndarray | None] = []
+        for i in range(self.spec.n_agents):
             if self.stores_obs_noise:
-                views[i][..., idx] += noise_of(i).astype(np.float32)
+                overlays.append(noise_of(i).astype(np.float32))
             elif redraw and model.obs_noise:
-                flat = views[i].reshape(-1, views.shape[-1])
-                flat[:, idx] += model.others_obs_noise(self.rng, flat.shape[0], i).astype(np.float32)
-        return views
+                noise = model.others_obs_noise(self.rng, int(np.prod(lead)), i).astype(np.float32)
+                overlays.append(noise.reshape(*lead, -1))
+            else:
+                overlays.append(None)
+        return overlays
 
-    def _action_views(self, actions: np.ndarray, stored_of: Any) -> np.ndarray:
-        n, model = self.spec.n_agents, self.model
-        views = np.repeat(actions[None], n, axis=0)
-        for i in range(n):
-            idx = model.others_act_idx[i]
+    def _action_overlays(self, actions: np.ndarray, stored_of: Any) -> list[np.ndarray | None]:
+        """Per viewer i, its observation of the others' entries of ``actions``: stored, drawn now, or None."""
+        model, lead = self.model, actions.shape[:-1]
+        overlays: list[np.ndarray | None] = []
+        for i in range(self.spec.n_agents):
             if self.stores_act_noise:
-                views[i][..., idx] = stored_of(i).astype(np.float32)
+                overlays.append(stored_of(i).astype(np.float32))
             elif self.redraw_noise and model.act_noise:
-                flat = views[i].reshape(-1, views.shape[-1])
-                flat[:, idx] = model.observed_others_actions(self.rng, flat, i).astype(np.float32)
-        return views
+                flat = actions.reshape(-1, actions.shape[-1])
+                overlays.append(model.observed_others_actions(self.rng, flat, i).astype(np.float32).reshape(*lead, -1))
+            else:
+                overlays.append(None)
+        return overlays
+
+    def _to_device(self, arrays: list[np.ndarray | None]) -> list[th.Tensor | None]:
+        """Host arrays with the same first axis to the model's device in one copy (packed side by side, split
+        there into contiguous tensors of their shapes, float32)."""
+        present = [a for a in arrays if a is not None]
+        rows = present[0].shape[0]
+        packed = self.to_torch(
+            np.concatenate([np.asarray(a, dtype=np.float32).reshape(rows, -1) for a in present], axis=1)
+        )
+        out: list[th.Tensor | None] = []
+        start = 0
+        for a in arrays:
+            if a is None:
+                out.append(None)
+                continue
+            width = int(np.prod(a.shape[1:]))
+            out.append(packed[:, start : start + width].reshape(a.shape).contiguous())
+            start += width
+        return out
+
+    @staticmethod
+    def _views(joint: th.Tensor, overlays: list[th.Tensor | None], own: list[slice], add: bool) -> th.Tensor:
+        """``(n, *joint.shape)``: agent i's view of ``joint``, its own entries (``own[i]``) as they are and the
+        others' with ``overlays[i]`` added (observation noise) or in their place (observed actions)."""
+        views = []
+        for sl, overlay in zip(own, overlays):
+            if overlay is None:
+                views.append(joint)
+                continue
+            before, after = joint[..., : sl.start], joint[..., sl.stop :]
+            if add:
+                before, after = before + overlay[..., : sl.start], after + overlay[..., sl.start :]
+            else:
+                before, after = overlay[..., : sl.start], overlay[..., sl.start :]
+            views.append(th.cat([before, joint[..., sl], after], dim=-1))
+        return th.stack(views)
 
     def transitions(self, rows: np.ndarray, steps: np.ndarray) -> MultiAgentSamples:
         """The transitions at (row, step), each agent's view."""
-        obs = self._obs_views(self.observations[rows, steps], lambda i: self.obs_noise[i][rows, steps], True)
-        next_obs = self._obs_views(
-            self.observations[rows, steps + 1], lambda i: self.obs_noise[i][rows, steps + 1], False
+        n = self.spec.n_agents
+        obs, next_obs, actions = (
+            self.observations[rows, steps],
+            self.observations[rows, steps + 1],
+            self.actions[rows, steps],
         )
-        actions = self._action_views(self.actions[rows, steps], lambda i: self.observed_actions[i][rows, steps])
+        obs_noise = self._obs_overlays(obs, lambda i: self.obs_noise[i][rows, steps], True)
+        next_noise = self._obs_overlays(next_obs, lambda i: self.obs_noise[i][rows, steps + 1], False)
+        observed = self._action_overlays(actions, lambda i: self.observed_actions[i][rows, steps])
+        rewards, terminated = self.rewards[rows, steps], self.terminated[rows, steps][:, None]
+        parts = self._to_device([obs, next_obs, actions, rewards, terminated, *obs_noise, *next_noise, *observed])
+        obs_t, next_t, actions_t, rewards_t, terminated_t = parts[:5]
+        obs_noise_t, next_noise_t, observed_t = parts[5 : 5 + n], parts[5 + n : 5 + 2 * n], parts[5 + 2 * n :]
+        obs_slices, act_slices = self.model.obs_slices, self.model.act_slices
         return MultiAgentSamples(
-            obs=self.to_torch(obs),
-            actions=self.to_torch(actions),
-            next_obs=self.to_torch(next_obs),
-            rewards=self.to_torch(self.rewards[rows, steps]),
-            terminated=self.to_torch(self.terminated[rows, steps][:, None]),
+            obs=self._views(obs_t, obs_noise_t, obs_slices, add=True),
+            actions=self._views(actions_t, observed_t, act_slices, add=False),
+            next_obs=self._views(next_t, next_noise_t, obs_slices, add=True),
+            rewards=rewards_t,
+            terminated=terminated_t,
         )
 
     def episodes(self, rows: np.ndarray, length: int | None = None) -> MultiAgentSamples:
         """Whole episodes of the given rows, padded to the longest of them (or to ``length``); padded steps are
         zero, mask 0."""
+        n = self.spec.n_agents
         length = int(self.lengths[rows].max()) if length is None else int(length)
         mask = (np.arange(length)[None, :] < self.lengths[rows][:, None]).astype(np.float32)
-        all_obs = self.observations[rows, : length + 1]
+        all_obs, actions = self.observations[rows, : length + 1], self.actions[rows, :length]
+        if self.redraw_noise:  # noise on the observations only, drawn now; the next observations exact
+            obs_noise = self._obs_overlays(all_obs[:, :length], None, True)
+        else:  # the stored noise of o_1..o_{L+1}: the same draws as observation and as next observation
+            obs_noise = self._obs_overlays(all_obs, lambda i: self.obs_noise[i][rows, : length + 1], False)
+        observed = self._action_overlays(actions, lambda i: self.observed_actions[i][rows, :length])
+        rewards, terminated = self.rewards[rows, :length], self.terminated[rows, :length]
+        parts = self._to_device([all_obs, actions, rewards, terminated, mask, *obs_noise, *observed])
+        all_obs_t, actions_t, rewards_t, terminated_t, mask_t = parts[:5]
+        obs_noise_t, observed_t = parts[5 : 5 + n], parts[5 + n :]
+        obs_slices = self.model.obs_slices
         if self.redraw_noise:
-            obs = self._obs_views(all_obs[:, :length], None, True)
-            next_obs = np.repeat(all_obs[None, :, 1:], self.spec.n_agents, axis=0)  # next observations exact
+            obs_t = self._views(all_obs_t[:, :length], obs_noise_t, obs_slices, add=True)
+            next_t = all_obs_t[None, :, 1:].expand(n, -1, -1, -1)
         else:
-            views = self._obs_views(all_obs, lambda i: self.obs_noise[i][rows, : length + 1], False)
-            obs, next_obs = views[:, :, :length], views[:, :, 1:]
-        actions = self._action_views(self.actions[rows, :length], lambda i: self.observed_actions[i][rows, :length])
+            views = self._views(all_obs_t, obs_noise_t, obs_slices, add=True)
+            obs_t, next_t = views[:, :, :length], views[:, :, 1:]
+        actions_t = self._views(actions_t, observed_t, self.model.act_slices, add=False)
         # Rows hold the previous occupant's data beyond their length: zero the padding.
-        pad = mask[None, :, :, None] == 0
-        obs, next_obs, actions = np.where(pad, 0.0, obs), np.where(pad, 0.0, next_obs), np.where(pad, 0.0, actions)
-        rewards = np.where(pad[0], 0.0, self.rewards[rows, :length])
-        terminated = self.terminated[rows, :length] * mask
+        pad = mask_t[None, :, :, None] == 0
         return MultiAgentSamples(
-            obs=self.to_torch(obs.astype(np.float32)),
-            actions=self.to_torch(actions.astype(np.float32)),
-            next_obs=self.to_torch(next_obs.astype(np.float32)),
-            rewards=self.to_torch(rewards.astype(np.float32)),
-            terminated=self.to_torch(terminated[..., None]),
-            mask=self.to_torch(mask[..., None]),
+            obs=th.where(pad, 0.0, obs_t),
+            actions=th.where(pad, 0.0, actions_t),
+            next_obs=th.where(pad, 0.0, next_t),
+            rewards=th.where(pad[0], 0.0, rewards_t),
+            terminated=(terminated_t * mask_t)[..., None],
+            mask=mask_t[..., None],
         )
 
     def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> MultiAgentSamples:
