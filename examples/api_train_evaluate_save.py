@@ -2,6 +2,7 @@
 
 python examples/api_train_evaluate_save.py --algo maddpg
 python examples/api_train_evaluate_save.py --algo rec_maddpg --timesteps 3000
+python examples/api_train_evaluate_save.py --algo rec_maddpg_lstm_actor  # recurrent actors: predict with a state
 
 The defaults (3000 env steps, small batches and replay) only show the API and finish in seconds; the agents
 barely learn. Thesis-scale runs use the algorithms' default hyperparameters (``MADDPG("MlpPolicy", task)``,
@@ -23,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.envs import make_vec_env
 
-ALGOS: dict[str, type[MADDPG]] = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}
+ALGOS: dict[str, type[MADDPG]] = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG, "rec_maddpg_lstm_actor": RecMADDPG}
 
 
 def build_model(algo: str, task: str, n_envs: int, seed: int) -> MADDPG:
@@ -31,23 +32,28 @@ def build_model(algo: str, task: str, n_envs: int, seed: int) -> MADDPG:
     env = make_vec_env(task, n_envs=n_envs, seed=seed)
     if algo == "maddpg":
         return MADDPG("MlpPolicy", env, learning_starts=500, batch_size=64, seed=seed, verbose=0)
-    # Rec-MADDPG counts its replay and batches in episodes.
-    return RecMADDPG("MlpLstm", env, batch_size=16, buffer_size=2000, seed=seed, verbose=0)
+    # Rec-MADDPG counts its replay and batches in episodes; its actors may be recurrent (the thesis's future work)
+    policy_kwargs = dict(recurrent_actor=algo == "rec_maddpg_lstm_actor")
+    return RecMADDPG("MlpLstm", env, batch_size=16, buffer_size=2000, seed=seed, verbose=0, policy_kwargs=policy_kwargs)
 
 
 def success_rate(model: MADDPG, env: VecEnv, n_episodes: int) -> float | None:
     """Fraction of ``n_episodes`` deterministic episodes whose final ``info['is_success']`` is true.
 
     The episodes are spread over the envs as ``evaluate_policy`` does; ``None`` when the task reports no success.
+    The policy's state goes from step to step and restarts with each episode, as with sb3-contrib's recurrent
+    policies (``state`` stays ``None`` for MLP actors).
     """
     n_envs = env.num_envs
     targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)])
     counts = np.zeros(n_envs, dtype=int)
     successes: list[bool] = []
     obs = env.reset()
+    state, episode_start = None, np.ones(n_envs, dtype=bool)
     while (counts < targets).any():
-        actions, _ = model.predict(obs, deterministic=True)
+        actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
         obs, _, dones, infos = env.step(actions)
+        episode_start = dones
         for k in np.flatnonzero(dones):
             if counts[k] < targets[k]:
                 if "is_success" not in infos[k]:
@@ -59,7 +65,7 @@ def success_rate(model: MADDPG, env: VecEnv, n_episodes: int) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algo", default="maddpg", help="maddpg or rec_maddpg")
+    parser.add_argument("--algo", default="maddpg", help="maddpg, rec_maddpg or rec_maddpg_lstm_actor")
     parser.add_argument("--task", default="speaker_listener", help="a thesis task or an mpe2 module name")
     parser.add_argument("--timesteps", type=int, default=3000, help="env steps to train")
     parser.add_argument("--n-envs", type=int, default=4, help="training envs")
@@ -95,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(args.save) if args.save else pathlib.Path(tmp) / f"{args.algo}_{args.task}"
         model.save(path)
-        loaded = ALGOS[args.algo].load(path)  # no env: the agent spec is saved with the model
+        loaded = ALGOS[args.algo].load(path)  # no env: the agent spec (and recurrent_actor) is saved with the model
         where = path.with_suffix(".zip") if args.save else "a temporary folder"
         print(f"saved to {where} and reloaded without an env")
         obs = eval_env.reset()

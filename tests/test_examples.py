@@ -28,7 +28,7 @@ def check_ok(result: subprocess.CompletedProcess, *expected: str) -> None:
         assert text in result.stdout, f"{text!r} not in the output:\n{result.stdout}"
 
 
-@pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg"])
+@pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg", "rec_maddpg_lstm_actor"])
 def test_api_train_evaluate_save(algo, tmp_path):
     result = run_example(
         "api_train_evaluate_save.py",
