@@ -76,6 +76,23 @@ def synchronize(device: str) -> None:
         th.cuda.synchronize()
 
 
+def alternated_medians(
+    models: dict[Any, Any], parts: dict[str, Any], repeats: int, device: str
+) -> dict[tuple[Any, str], float]:
+    """Median ms of every part (a function of a model) for every model, the models timed in turn ``repeats``
+    times, so that a slower phase of a noisy machine falls on all of them alike."""
+    times: dict[tuple[Any, str], list[float]] = {}
+    for _ in range(repeats):
+        for key, model in models.items():
+            for name, part in parts.items():
+                synchronize(device)
+                start = time.perf_counter()
+                part(model)
+                synchronize(device)
+                times.setdefault((key, name), []).append(time.perf_counter() - start)
+    return {key: 1000 * float(np.median(v)) for key, v in times.items()}
+
+
 def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     results = {}
@@ -569,7 +586,7 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
             for compiled in (False, True):
                 hp["compile_agent_models"] = compiled
                 model = cls(policy, task, n_envs=n_envs, seed=0, device=args.device, **hp)
-                model.learn(model.learning_starts)
+                model.learn(model.learning_starts - model.n_envs)  # stops just before the first update round
                 start = time.perf_counter()
                 model.train(1, model.batch_size)  # the first round compiles
                 if compiled:
@@ -577,19 +594,8 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
                     if model._compile_fallback is not None:  # e.g. on a GPU: the "compiled" column runs eagerly
                         print(f"({cls.__name__} {task}: {model._compile_fallback})")
                 models[compiled] = model
-            times: dict[tuple[bool, str], list[float]] = {}
-            for _ in range(args.repeats):
-                for compiled, model in models.items():
-                    synchronize(args.device)
-                    start = time.perf_counter()
-                    model.train(1, model.batch_size)
-                    synchronize(args.device)
-                    times.setdefault((compiled, "round"), []).append(time.perf_counter() - start)
-                    start = time.perf_counter()
-                    model._train_agent_models()
-                    synchronize(args.device)
-                    times.setdefault((compiled, "models"), []).append(time.perf_counter() - start)
-            med = {key: 1000 * float(np.median(v)) for key, v in times.items()}
+            parts = {"round": lambda m: m.train(1, m.batch_size), "models": lambda m: m._train_agent_models()}
+            med = alternated_medians(models, parts, args.repeats, args.device)
             row = {
                 "algo": cls.__name__,
                 "task": task,
@@ -630,19 +636,15 @@ def bench_recurrent_actor(args: argparse.Namespace) -> dict[str, Any]:
             model.learn(model.learning_starts)
             model.train(1, model.batch_size)  # warm-up
             models[recurrent] = model
-        times: dict[tuple[bool, str], list[float]] = {}
-        for _ in range(args.repeats):
-            for recurrent, model in models.items():
-                synchronize(args.device)
-                start = time.perf_counter()
-                model.train(1, model.batch_size)
-                synchronize(args.device)
-                times.setdefault((recurrent, "round"), []).append(time.perf_counter() - start)
-                start = time.perf_counter()
-                for _ in range(25):
-                    model._sample_action(0, None, model.n_envs)
-                times.setdefault((recurrent, "act"), []).append((time.perf_counter() - start) / 25)
-        med = {key: 1000 * float(np.median(v)) for key, v in times.items()}
+
+        def act(m) -> None:  # 25 exploration steps of all copies (an episode's worth)
+            for _ in range(25):
+                m._sample_action(0, None, m.n_envs)
+
+        parts = {"round": lambda m: m.train(1, m.batch_size), "act": act}
+        med = alternated_medians(models, parts, args.repeats, args.device)
+        for recurrent in models:
+            med[(recurrent, "act")] /= 25
         row = {
             "task": task,
             "n_envs": n_envs,
