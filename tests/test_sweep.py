@@ -358,3 +358,23 @@ def test_gpus_per_run_reach_ray_and_the_runs_device(tmp_path, monkeypatch, capsy
         with pytest.raises(SystemExit) as excinfo:
             sweep.main([*args, "--gpus-per-run", "1"])
         assert excinfo.value.code == 2 and "this machine has no CUDA device" in capsys.readouterr().err
+
+
+def test_a_variant_runs_and_reports_as_an_algorithm_of_its_own(tmp_path, capsys):
+    """rec_maddpg_lstm_actor (Rec-MADDPG with recurrent actors) beside rec_maddpg: its own run folders, results
+    rows, report rows and test columns."""
+    folder = str(tmp_path / "sweep")
+    grid = "--tasks speaker_listener --algos rec_maddpg,rec_maddpg_lstm_actor --seeds 0,1".split()
+    assert sweep.main([*grid, "-f", folder, "--workers", "2", *FAST, "-n", "600"]) == 0
+    rows = _results(folder)
+    assert sorted(r["algo"] for r in rows) == ["rec_maddpg"] * 2 + ["rec_maddpg_lstm_actor"] * 2
+    with open(os.path.join(folder, "rec_maddpg_lstm_actor", "speaker_listener_none_s0", "run.yml")) as f:
+        run = yaml.safe_load(f)
+    assert run["algo"] == "rec_maddpg" and run["hyperparams"]["policy_kwargs"]["recurrent_actor"] is True
+    capsys.readouterr()
+    assert report.main([folder]) == 0
+    table = open(os.path.join(folder, "report", "report.md")).read()
+    assert "| none | 0 | rec_maddpg | 2 |" in table and "| none | 0 | rec_maddpg_lstm_actor | 2 |" in table
+    with open(os.path.join(folder, "report", "report.csv")) as f:
+        cells = {c["algo"]: c for c in csv.DictReader(f)}
+    assert "p_final_return_vs_rec_maddpg_lstm_actor" in cells["rec_maddpg"]
