@@ -20,6 +20,7 @@ from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.rec_maddpg import RecurrentActors
 from sb3_marl.zoo import enjoy, sweep, train
 from sb3_marl.zoo.config import algo_label, resolve_algo
+from sb3_marl.zoo.qerror import collect_episodes
 
 POLICY = dict(net_arch=[16, 16], lstm_hidden_size=16, recurrent_actor=True)
 
@@ -223,3 +224,14 @@ def test_zoo_variant_label_folder_and_sweep_cells(tmp_path, capsys):
     assert [c.algo for c in cells] == ["rec_maddpg", "rec_maddpg_lstm_actor"]
     assert cells[1].run_dir("L").endswith("L/rec_maddpg_lstm_actor/spread_none_s0")
     assert cells[1].zoo_args()[:4] == ["--task", "spread", "--algo", "rec_maddpg_lstm_actor"]
+
+
+def test_qerror_episodes_are_played_with_the_state_carried():
+    model = trained()
+    episodes = collect_episodes(model, make_vec_env("speaker_listener", n_envs=3, seed=4))
+    env = make_vec_env("speaker_listener", n_envs=3, seed=4)
+    obs, state, start = env.reset(), None, np.ones(3, dtype=bool)
+    for t in range(len(episodes[0]["actions"])):
+        actions, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        np.testing.assert_array_equal(episodes[0]["actions"][t], actions[0])
+        obs, _, start, _ = env.step(actions)
