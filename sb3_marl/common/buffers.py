@@ -342,7 +342,10 @@ class MultiAgentReplayBuffer(BaseBuffer):
 
     def _to_device(self, arrays: list[np.ndarray | None]) -> list[th.Tensor | None]:
         """Host arrays with the same first axis to the model's device in one copy (packed side by side, split
-        there into contiguous tensors of their shapes, float32)."""
+        there into contiguous tensors of their shapes, float32). On the CPU they are not copied at all: each is a
+        fresh gather from the storage, so its tensor may share its memory."""
+        if self.device.type == "cpu":
+            return [None if a is None else th.from_numpy(np.ascontiguousarray(a, dtype=np.float32)) for a in arrays]
         present = [a for a in arrays if a is not None]
         rows = present[0].shape[0]
         packed = self.to_torch(
