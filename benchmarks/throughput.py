@@ -676,27 +676,22 @@ def bench_sampling(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     print("| algo | main batch (ms) | 20 agent-model batches (ms) | update round (ms) |")
     print("|---|---:|---:|---:|")
+    models = {}
     for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
         model = cls(policy, "spread", seed=0, use_agent_models=True, other_obs_sigma=0.6, device=args.device)
         model.learn(model.learning_starts)
-        buf = model.replay_buffer
-        main_batch = buf.sample if cls is MADDPG else buf.sample_episodes
-        parts = {
-            "main_ms": lambda draw=main_batch, size=model.batch_size: draw(size),
-            "models_ms": lambda buf=buf: buf.sample_recent_batches(20, 64, 5000),
-            "round_ms": lambda model=model: model.train(1, model.batch_size),
-        }
-        row: dict[str, Any] = {"algo": cls.__name__}
-        for key, fn in parts.items():
-            fn()
-            times = []
-            for _ in range(max(args.repeats, 3)):
-                synchronize(args.device)
-                start = time.perf_counter()
-                fn()
-                synchronize(args.device)
-                times.append(time.perf_counter() - start)
-            row[key] = 1000 * float(np.median(times))
+        models[cls.__name__] = model
+    parts = {
+        "main_ms": lambda m: m._sample_batch(m.batch_size),  # 1024 transitions / 256 episodes
+        "models_ms": lambda m: m._sample_model_batches(),  # the round's 20 batches of 64
+        "round_ms": lambda m: m.train(1, m.batch_size),
+    }
+    for model in models.values():  # warm-up
+        for part in parts.values():
+            part(model)
+    med = alternated_medians(models, parts, max(args.repeats, 3), args.device)
+    for algo in models:
+        row: dict[str, Any] = {"algo": algo, **{key: med[(algo, key)] for key in parts}}
         rows.append(row)
         print(f"| {row['algo']} | {row['main_ms']:.2f} | {row['models_ms']:.2f} | {row['round_ms']:.1f} |", flush=True)
     return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "rows": rows}
