@@ -21,12 +21,17 @@
 7. ``recurrent-actor``: ms per Rec-MADDPG update round and per exploration step with MLP and with recurrent actors
    (``policy_kwargs=dict(recurrent_actor=True)``), thesis settings with agent models, alternated in one process.
 8. ``sampling``: ms per batch drawn from the replay and per update round (spread, obs noise, agent models).
+9. ``floor``: the MADDPG update round against its arithmetic floor (issue 20): the matrix-product FLOPs of one
+   round with the thesis settings and agent models, counted by ``torch.utils.flop_counter`` on the eager round,
+   over the rate of a 2048^3 ``th.mm`` on this machine and thread count; the round timed eager and compiled
+   (``compile_agent_models``), alternated.
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
 
-``--device cuda`` runs the updates, rec-floor, compile, recurrent-actor and sampling sections on a GPU (each timer waits
-for the GPU's queued work); the results' ``machine`` then names the GPUs, and each section records its device.
+``--device cuda`` runs the updates, rec-floor, compile, recurrent-actor, sampling and floor sections on a GPU (each
+timer waits for the GPU's queued work); the results' ``machine`` then names the GPUs, and each section records its
+device.
 
 Results go to benchmarks/results/throughput.json, or the file ``--results`` names (one file per machine: each
 section is replaced when it is rerun, except the timed runs, whose rows replace only those of the same settings;
@@ -65,7 +70,7 @@ NAIVE_REF = "2f48c93"
 PROGRESS_STEPS = 50_000
 #: sections that need an input (a checkpoint) and so are not part of ``all``
 NOT_IN_ALL = ("denormals", "compile")
-SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor", "sampling")
+SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor", "sampling", "floor")
 
 
 def synchronize(device: str) -> None:
@@ -697,6 +702,69 @@ def bench_sampling(args: argparse.Namespace) -> dict[str, Any]:
     return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "rows": rows}
 
 
+# -- 9. the MADDPG round against its arithmetic floor (issue 20) ---------------------------------------------------
+def matmul_gflops(device: str, size: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of a ``size``^3 ``th.mm`` (the median of ``repeats``): the rate the floor assumes."""
+    import torch as th
+
+    a, b = th.randn(size, size, device=device), th.randn(size, size, device=device)
+    th.mm(a, b)  # warm-up
+    times = []
+    for _ in range(repeats):
+        synchronize(device)
+        start = time.perf_counter()
+        th.mm(a, b)
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return 2 * size**3 / float(np.median(times)) / 1e9
+
+
+def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
+    """MADDPG rounds (thesis settings, agent models) against ``FLOPs / matmul rate``, eager and compiled."""
+    import torch as th
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sb3_marl import MADDPG
+
+    th.set_num_threads(args.threads)
+    rate = matmul_gflops(args.device)
+    print(f"2048^3 th.mm: {rate:.1f} GFLOP/s ({args.threads} thread(s))")
+    print("| task | GFLOP a round | floor (ms) | round, eager (ms) | / floor | round, compiled (ms) | / floor |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    rows = []
+    for task in args.tasks.split(","):
+        policy, n_envs, hp = thesis_settings("maddpg", task, agent_models=True)
+        models = {}
+        for compiled in (False, True):
+            model = MADDPG(policy, task, n_envs=n_envs, seed=0, device=args.device, compile_agent_models=compiled, **hp)
+            model.learn(model.learning_starts)
+            model.train(1, model.batch_size)  # warm-up (the compiled model compiles here)
+            models[compiled] = model
+        with FlopCounterMode(display=False) as counter:
+            models[False].train(1, models[False].batch_size)
+        gflop = counter.get_total_flops() / 1e9
+        med = alternated_medians(models, {"round": lambda m: m.train(1, m.batch_size)}, args.repeats, args.device)
+        floor_ms = gflop / rate * 1000
+        row = {
+            "task": task,
+            "gflop_per_round": gflop,
+            "matmul_gflops": rate,
+            "floor_ms": floor_ms,
+            "eager_round_ms": med[(False, "round")],
+            "compiled_round_ms": med[(True, "round")],
+        }
+        row["eager_ratio"] = row["eager_round_ms"] / floor_ms
+        row["compiled_ratio"] = row["compiled_round_ms"] / floor_ms
+        rows.append(row)
+        print(
+            f"| {task} | {gflop:.3f} | {floor_ms:.1f} | {row['eager_round_ms']:.1f} | {row['eager_ratio']:.1f}x | "
+            f"{row['compiled_round_ms']:.1f} | {row['compiled_ratio']:.1f}x |",
+            flush=True,
+        )
+    note = "matrix-product FLOPs of one eager round (torch.utils.flop_counter); medians of alternated rounds"
+    return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "note": note, "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=[*SECTIONS, "all", "_run"])
@@ -746,6 +814,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["compile"] = bench_compile
     sections["recurrent-actor"] = bench_recurrent_actor
     sections["sampling"] = bench_sampling
+    sections["floor"] = bench_floor
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")
