@@ -15,7 +15,7 @@
    run from a git worktree) vs batched (this tree), with the thesis settings and agent models.
 4. ``rec-floor``: the Rec-MADDPG floor, the recurrent-critic passes the method needs alone (the critic's pass
    with backprop-through-time, the target critic's pass, the updated critic's pass for the actor loss), against
-   a whole update round.
+   a whole update round, the two timed alternately.
 6. ``compile``: ms per update round and per round of agent-model steps with ``compile_agent_models`` off and
    on, the two models in one process, timed in alternated blocks (medians), and the compilation's cost.
 7. ``recurrent-actor``: ms per Rec-MADDPG update round and per exploration step with MLP and with recurrent actors
@@ -25,6 +25,9 @@
    round with the thesis settings and agent models, counted by ``torch.utils.flop_counter`` on the eager round,
    over the rate of a 2048^3 ``th.mm`` on this machine and thread count; the round timed eager and compiled
    (``compile_agent_models``), alternated.
+10. ``threads``: 1 against 2 torch threads in one process (``th.set_num_threads`` switched between alternated
+   repeats): ms per update round and per chunk of training (collection and rounds) of both algorithms, thesis
+   settings as a long zoo run has them (agent models, the agent-model step compiled).
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -70,7 +73,18 @@ NAIVE_REF = "2f48c93"
 PROGRESS_STEPS = 50_000
 #: sections that need an input (a checkpoint) and so are not part of ``all``
 NOT_IN_ALL = ("denormals", "compile")
-SECTIONS = ("env", "run", "updates", "rec-floor", "denormals", "compile", "recurrent-actor", "sampling", "floor")
+SECTIONS = (
+    "env",
+    "run",
+    "updates",
+    "rec-floor",
+    "denormals",
+    "compile",
+    "recurrent-actor",
+    "sampling",
+    "floor",
+    "threads",
+)
 
 
 def synchronize(device: str) -> None:
@@ -463,32 +477,28 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     for task in TASKS:
         model = RecMADDPG("MlpLstm", task, seed=0, device=args.device)
         model.learn(model.learning_starts)
+        models = {"default": model}
         batch = model._sample_batch(model.batch_size)
-        policy = model.policy
-        inputs = policy.critic_inputs_all(batch.obs, batch.actions)
 
-        def floor(policy=policy, inputs=inputs) -> None:
+        def floor(model, batch=batch) -> None:
             # exactly the recurrent passes of a round, as the algorithm runs them: each critic along the episodes
             # with BPTT (nn.LSTM), the target critics' states, the updated critics' states for the actor loss
+            policy = model.policy
+            inputs = policy.critic_inputs_all(batch.obs, batch.actions)
             q = th.stack([critic.sequence(x)[0] for critic, x in zip(policy.critics, inputs)])
             q.sum().backward()
             StackedRecurrent(policy.critics_target).states(inputs)
             StackedRecurrent(policy.critics).states(inputs)
 
-        def whole(model=model) -> None:
-            model.train(1, model.batch_size)
-
-        for fn in (floor, whole):
-            fn()
-        timings = {}
-        for name, fn in (("floor", floor), ("round", whole)):
-            synchronize(args.device)
-            start = time.perf_counter()
-            for _ in range(args.repeats):
-                fn()
-            synchronize(args.device)
-            timings[name] = (time.perf_counter() - start) / args.repeats * 1000
-        row = {"task": task, "floor_ms": timings["floor"], "round_ms": timings["round"]}
+        parts = {"floor": floor, "round": lambda m: m.train(1, m.batch_size)}
+        for part in parts.values():  # warm-up
+            part(model)
+        med = alternated_medians(models, parts, args.repeats, args.device)
+        row = {
+            "task": task,
+            "floor_ms": med[("default", "floor")],
+            "round_ms": med[("default", "round")],
+        }
         row["ratio"] = row["round_ms"] / row["floor_ms"]
         rows.append(row)
         print(f"| {task} | {row['floor_ms']:.1f} | {row['round_ms']:.1f} | {row['ratio']:.2f} |", flush=True)
@@ -497,6 +507,7 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
         "device": args.device,
         "repeats": args.repeats,
         "batch_episodes": 256,
+        "note": "medians of alternated repeats; the floor's gradients land in the critics' .grad, which train() resets",
         "rows": rows,
     }
 
@@ -725,8 +736,12 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     from torch.utils.flop_counter import FlopCounterMode
 
     from sb3_marl import MADDPG
+    from sb3_marl.common.utils import flush_denormals, keep_freed_memory
 
     th.set_num_threads(args.threads)
+    # the models' CPU settings before the first large torch operation starts torch's worker threads
+    flush_denormals()
+    keep_freed_memory()
     rate = matmul_gflops(args.device)
     print(f"2048^3 th.mm: {rate:.1f} GFLOP/s ({args.threads} thread(s))")
     print("| task | GFLOP a round | floor (ms) | round, eager (ms) | / floor | round, compiled (ms) | / floor |")
@@ -763,6 +778,57 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
         )
     note = "matrix-product FLOPs of one eager round (torch.utils.flop_counter); medians of alternated rounds"
     return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "note": note, "rows": rows}
+
+
+# -- 10. torch threads: 1 against 2 (issue 20: the defaults chosen by measurement) --------------------------------
+def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
+    """Update rounds and training chunks at 1 and 2 torch threads, alternated in one process."""
+    import torch as th
+
+    from sb3_marl import MADDPG, RecMADDPG
+    from sb3_marl.common.utils import flush_denormals, keep_freed_memory
+
+    flush_denormals()  # before torch starts its worker threads: they inherit the float mode
+    keep_freed_memory()
+    chunk = 3_200  # env steps: 100 vector steps of the 32 copies, 32 update rounds
+    print(f"| algo | task | round, 1 thread (ms) | 2 threads (ms) | {chunk:,} env steps, 1 thread (s) | 2 (s) |")
+    print("|---|---|---:|---:|---:|---:|")
+    rows = []
+    for cls, algo in ((MADDPG, "maddpg"), (RecMADDPG, "rec_maddpg")):
+        if algo not in args.algos.split(","):
+            continue
+        for task in args.tasks.split(","):
+            policy, n_envs, hp = thesis_settings(algo, task, agent_models=True)
+            hp["compile_agent_models"] = True  # as the zoo runs 1.5M steps
+            th.set_num_threads(1)
+            model = cls(policy, task, n_envs=n_envs, seed=0, device=args.device, **hp)
+            model.learn(model.learning_starts + chunk)
+            times: dict[tuple[int, str], list[float]] = {}
+            for _ in range(args.repeats):
+                for threads in (1, 2):
+                    th.set_num_threads(threads)
+                    for name, part in (
+                        ("round", lambda m=model: m.train(1, m.batch_size)),
+                        ("chunk", lambda m=model: m.learn(chunk, reset_num_timesteps=False)),
+                    ):
+                        start = time.perf_counter()
+                        part()
+                        times.setdefault((threads, name), []).append(time.perf_counter() - start)
+            med = {key: float(np.median(v)) for key, v in times.items()}
+            row = {
+                "algo": cls.__name__,
+                "task": task,
+                "round_ms": {t: 1000 * med[(t, "round")] for t in (1, 2)},
+                "chunk_s": {t: med[(t, "chunk")] for t in (1, 2)},
+            }
+            rows.append(row)
+            print(
+                f"| {row['algo']} | {task} | {row['round_ms'][1]:.1f} | {row['round_ms'][2]:.1f} | "
+                f"{row['chunk_s'][1]:.2f} | {row['chunk_s'][2]:.2f} |",
+                flush=True,
+            )
+    note = f"medians of alternated repeats; a chunk is learn({chunk}) continuing the run"
+    return {"device": args.device, "repeats": args.repeats, "chunk_env_steps": chunk, "note": note, "rows": rows}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -815,6 +881,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["recurrent-actor"] = bench_recurrent_actor
     sections["sampling"] = bench_sampling
     sections["floor"] = bench_floor
+    sections["threads"] = bench_threads
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")

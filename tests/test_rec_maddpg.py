@@ -11,7 +11,7 @@ from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.common.observation_model import OtherAgentsObservationModel
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.rec_maddpg import MlpLstmPolicy, RecurrentCritic
-from sb3_marl.rec_maddpg.policies import StackedRecurrent, lstm_cell, lstm_cell_reference
+from sb3_marl.rec_maddpg.policies import lstm_cell, lstm_cell_reference
 
 SMALL = dict(batch_size=8, learning_starts=100, buffer_size=200, model_batch_size=16, model_gradient_steps=2)
 
@@ -135,44 +135,6 @@ def test_states_and_step_equal_the_torch_lstm():
         np.testing.assert_allclose(h_all[:, t + 1].numpy(), h.detach().numpy(), atol=1e-6)
         np.testing.assert_allclose(c_all[:, t + 1].numpy(), c.detach().numpy(), atol=1e-6)
         np.testing.assert_allclose(q[:, t].detach().numpy(), critic.head(h).detach().numpy(), atol=1e-6)
-
-
-def test_branches_from_the_pass_equal_steps_from_its_states_and_torch_lstm_cells():
-    # three critics of different input widths (zero-padded members), trained-looking weights, a 2-D batch lead
-    th.manual_seed(1)
-    critics = [RecurrentCritic(width, 16) for width in (7, 5, 7)]
-    for critic in critics:
-        with th.no_grad():
-            for p in critic.parameters():
-                p.add_(0.3 * th.randn_like(p))
-        critic.requires_grad_(False)  # as in the actor loss: gradient to the inputs only
-    stacked = StackedRecurrent(critics)
-    x, other = th.randn(3, 2, 4, 6, 7), th.randn(3, 2, 4, 6, 7)
-    h_all, c_all = stacked.states(x)
-    for after, picked in ((True, slice(1, None)), (False, slice(None, -1))):
-        hw, c = stacked.branch_points(x, after=after)
-        assert hw.shape == (3, 2, 4, 6, 64) and c.shape == (3, 2, 4, 6, 16)
-        branch_x = other.clone().requires_grad_(True)
-        out = stacked.branch(branch_x, hw, c)
-        reference_x = other.clone().requires_grad_(True)
-        reference = stacked.step(reference_x, h_all[..., picked, :], c_all[..., picked, :])
-        th.testing.assert_close(out, reference, rtol=0, atol=1e-6)
-        (out**2).sum().backward()
-        (reference**2).sum().backward()
-        th.testing.assert_close(branch_x.grad, reference_x.grad, rtol=0, atol=1e-6)
-        # each member against torch's own cell from the state before / after step t
-        for a, critic in enumerate(critics):
-            cell = th.nn.LSTMCell(16, 16)
-            cell.load_state_dict({k.replace("_l0", ""): v for k, v in critic.lstm.state_dict().items()})
-            h, cc = critic.h0.expand(8, 16), critic.c0.expand(8, 16)
-            states = [(h, cc)]
-            for t in range(6):
-                h, cc = cell(critic.encoder(x[a, ..., t, : critic.input_dim].reshape(8, -1)), (h, cc))
-                states.append((h, cc))
-            for t in range(6):
-                h_b, c_b = states[t + 1] if after else states[t]
-                h_next, _ = cell(critic.encoder(other[a, ..., t, : critic.input_dim].reshape(8, -1)), (h_b, c_b))
-                th.testing.assert_close(out[a, ..., t, :].reshape(8, 1), critic.head(h_next), rtol=0, atol=1e-5)
 
 
 def test_learned_initial_state_receives_gradient():

@@ -171,49 +171,20 @@ class StackedRecurrent:
     def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Every member's LSTM states along episodes ``x`` ``(A, ..., L, in)``: ``h``, ``c`` ``(A, ..., L + 1, H)``,
         index 0 the learned initial state (no gradient)."""
-        hs, cs, _ = self._scan(x, keep_recurrent=False)
-        shape = (x.shape[0], *x.shape[1:-2], x.shape[-2] + 1, -1)
-        with th.no_grad():
-            return th.stack(hs, dim=2).reshape(shape), th.stack(cs, dim=2).reshape(shape)
-
-    def branch_points(self, x: th.Tensor, after: bool) -> tuple[th.Tensor, th.Tensor]:
-        """Where one-step branches leave episodes ``x`` ``(A, ..., L, in)``: for each step t the recurrent term of the
-        gates ``W_hh h`` ``(A, ..., L, 4H)`` and the cell ``c`` ``(A, ..., L, H)`` of the state before step t
-        (``after=False``: ``h_0..h_{L-1}``, a step's action substituted, eq 3.6) or after it (``after=True``:
-        ``h_1..h_L``, the next step, eq 3.3), for :meth:`branch`. The pass along the episodes computes ``W_hh h``
-        anyway; reusing it saves the branch a second product over all (b, t) (no gradient)."""
-        _, cs, hws = self._scan(x, keep_recurrent=True, through_last=after)
-        hws, cs = (hws[1:], cs[1:]) if after else (hws, cs[:-1])
-        shape = (x.shape[0], *x.shape[1:-2], x.shape[-2], -1)
-        with th.no_grad():
-            return th.stack(hws, dim=2).reshape(shape), th.stack(cs, dim=2).reshape(shape)
-
-    def _scan(
-        self, x: th.Tensor, keep_recurrent: bool, through_last: bool = False
-    ) -> tuple[list[th.Tensor], list[th.Tensor], list[th.Tensor]]:
-        """The pass along episodes ``x`` ``(A, ..., L, in)`` (no gradient): the states ``h_t``, ``c_t``
-        ``(A, B, H)`` for t = 0..L and, if ``keep_recurrent``, ``W_hh h_t`` ``(A, B, 4H)`` for t < L (t <= L with
-        ``through_last``), B the flattened leading batch."""
-        a, length = x.shape[0], x.shape[-2]
+        a, lead, length = x.shape[0], x.shape[1:-2], x.shape[-2]
         x = x.reshape(a, -1, length, x.shape[-1])
         b = x.shape[1]
         with th.no_grad():
             x_proj = self._gates_input(x.reshape(a, b * length, -1)).reshape(a, b, length, -1)
             h = self.h0.unsqueeze(1).expand(a, b, -1)
             c = self.c0.unsqueeze(1).expand(a, b, -1)
-            hs, cs, hws = [h], [c], []
+            hs, cs = [h], [c]
             for t in range(length):
-                if keep_recurrent:
-                    hws.append(th.bmm(h, self.w_hh))
-                    gates = x_proj[:, :, t] + hws[-1]  # baddbmm's sum, kept apart
-                else:
-                    gates = th.baddbmm(x_proj[:, :, t], h, self.w_hh)
-                h, c = _one_sigmoid_cell(gates, c)
+                h, c = _one_sigmoid_cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c)
                 hs.append(h)
                 cs.append(c)
-            if keep_recurrent and through_last:
-                hws.append(th.bmm(h, self.w_hh))
-            return hs, cs, hws
+            shape = (a, *lead, length + 1, -1)
+            return th.stack(hs, dim=2).reshape(shape), th.stack(cs, dim=2).reshape(shape)
 
     def advance(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """One step of every member from ``(h, c)`` for inputs ``x`` ``(A, ..., in)``: the outputs ``(A, ..., out)``
@@ -229,20 +200,12 @@ class StackedRecurrent:
         """The outputs of :meth:`advance` alone (e.g. ``Q`` ``(A, ..., 1)`` of branched critic steps)."""
         return self.advance(x, h, c)[0]
 
-    def branch(self, x: th.Tensor, hw: th.Tensor, c: th.Tensor) -> th.Tensor:
-        """:meth:`step` from :meth:`branch_points` (``W_hh h`` given instead of ``h``): the outputs ``(A, ..., out)``
-        of one step of inputs ``x`` ``(A, ..., in)``, with gradient to ``x`` (the actor loss)."""
-        a = x.shape[0]
-        gates = self._gates_input(x.reshape(a, -1, x.shape[-1])).add_(hw.reshape(a, -1, hw.shape[-1]))
-        h_new, _ = _one_sigmoid_cell(gates, c.reshape(a, -1, c.shape[-1]))
-        return th.baddbmm(self.head_b, h_new, self.head_w).reshape(*x.shape[:-1], -1)
-
     def next_step_outputs(self, x: th.Tensor, next_x: th.Tensor) -> th.Tensor:
         """Along episodes ``x`` ``(A, ..., L, in)``, the outputs of one step with ``next_x[..., t, :]`` from the state
         after step t (inputs ``x[..., :t+1, :]``): what each member outputs at the next step (no gradient)."""
-        hw, c = self.branch_points(x, after=True)
+        h, c = self.states(x)
         with th.no_grad():
-            return self.branch(next_x, hw, c)
+            return self.step(next_x, h[..., 1:, :], c[..., 1:, :])
 
 
 class RecurrentActors(nn.ModuleList):

@@ -132,8 +132,8 @@ class RecMADDPG(MADDPG):
             return thesis_code.target_q_next(critics, next_inputs)
         # one batched pass over all agents: the states along the stored episodes, then the branched steps
         stacked = StackedRecurrent(critics)
-        hw, c = stacked.branch_points(self.policy.critic_inputs_all(batch.obs, batch.actions), after=True)
-        return stacked.branch(next_inputs, hw, c)
+        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
+        return stacked.step(next_inputs, h_all[:, :, 1:], c_all[:, :, 1:])
 
     def _q_own_action(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
         """Eq 3.6. Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at
@@ -143,5 +143,5 @@ class RecMADDPG(MADDPG):
         if self.thesis_code_compat:
             return thesis_code.q_own_action(critics, branch_inputs)
         stacked = StackedRecurrent(critics)
-        hw, c = stacked.branch_points(self.policy.critic_inputs_all(batch.obs, batch.actions), after=False)
-        return stacked.branch(branch_inputs, hw, c)
+        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
+        return stacked.step(branch_inputs, h_all[:, :, :-1], c_all[:, :, :-1])
