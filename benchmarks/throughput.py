@@ -7,7 +7,8 @@
    mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
    per thesis task and per mpe2 original, under random soft actions.
 2. ``run``: wall time of a whole training run with the thesis settings (``zoo_configs/<algo>.yml``) on
-   spread, evaluation included (50 deterministic episodes every 1000 env steps, as one batch), split into env,
+   spread, evaluation included (50 deterministic episodes every 1000 env steps, as one batch; the agent-model step
+   compiled in runs of at least 300,000 env steps, as the zoo's), split into env,
    inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it). Each run
    checkpoints every ``--checkpoint-freq`` env steps; rerunning the same command after an interruption continues
    it (the times add up over the segments, without the checkpoints' own writing and reading).
@@ -237,10 +238,13 @@ def one_run(
     from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
     from sb3_marl.zoo import checkpoint as ckpt
+    from sb3_marl.zoo.train import COMPILE_MIN_TIMESTEPS
 
     th.set_num_threads(threads)
     keep_freed_memory()
     policy, n_envs, hp = thesis_settings(algo, task, n_envs, agent_models)
+    # as the zoo runs it: a long run compiles the agent-model step
+    hp["compile_agent_models"] = steps >= COMPILE_MIN_TIMESTEPS
     hp.update(overrides or {})
     cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
     load_start = time.perf_counter()
@@ -301,6 +305,7 @@ def one_run(
         "steps": steps,
         "n_envs": n_envs,
         "agent_models": bool(model.use_agent_models),
+        "compiled_agent_models": bool(model.compile_agent_models and model._compile_fallback is None),
         "threads": threads,
         "wall_s": round(wall, 2),
         "split_s": split,
