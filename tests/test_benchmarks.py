@@ -185,3 +185,30 @@ def test_campaign_verdicts():
     assert campaign.verdict("none", row(0.5, p=0.6), row(0.45)) == "agrees"
     assert campaign.verdict("rec_maddpg", row(0.9, n=2), row(0.3)) == "not yet run"
     assert campaign.verdict("rec_maddpg", None, row(0.3)) == "not yet run"
+
+
+def test_listener_ablation_shuffles_the_speakers_message_and_nothing_else():
+    import listener_ablation
+
+    from sb3_marl.envs import make_vec_env
+
+    # the slice is where the listener reads the speaker's message: a message sent is the one read there
+    env = make_vec_env("speaker_listener", n_envs=3, seed=0)
+    env.reset()
+    actions = np.zeros((3, env.action_space.shape[0]), dtype=np.float32)
+    actions[np.arange(3), [0, 1, 2]] = 1.0  # the speaker's 3 message entries come first
+    obs = env.step(actions)[0]
+    np.testing.assert_array_equal(obs["listener_0"][:, listener_ablation.MESSAGE], np.eye(3))
+
+    seen = {}
+
+    class Capture:
+        def predict(self, observation, **kwargs):
+            seen.update(observation)
+            return None, None
+
+    order = np.array([1, 2, 0])
+    listener_ablation.ShuffledMessage(Capture(), order).predict(obs, deterministic=True)
+    np.testing.assert_array_equal(seen["speaker_0"], obs["speaker_0"])
+    np.testing.assert_array_equal(seen["listener_0"][:, :8], obs["listener_0"][:, :8])
+    np.testing.assert_array_equal(seen["listener_0"][:, 8:], np.eye(3)[order])
