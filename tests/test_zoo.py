@@ -583,3 +583,20 @@ def test_long_runs_compile_the_agent_model_step_short_ones_do_not(tmp_path):
     args = parser.parse_args(["--task", "spread", "-params", "compile_agent_models:False", "-f", str(tmp_path)])
     assert train.resolve_run(args, parser)["hyperparams"]["compile_agent_models"] is False  # the user's choice wins
     assert os.listdir(tmp_path) == []  # resolving a run writes nothing
+
+
+@pytest.mark.parametrize(
+    ("algo", "threads", "expected"),
+    [
+        ("maddpg", None, 1),  # a second thread does not speed MADDPG's updates up (docs/benchmarks.md)
+        ("rec_maddpg", None, min(2, os.cpu_count() or 1)),
+        ("rec_maddpg_lstm_actor", None, min(2, os.cpu_count() or 1)),
+        ("maddpg", "3", 3),  # the user's choice, set before anything else runs
+    ],
+)
+def test_torch_threads_default_by_algorithm(tmp_path, monkeypatch, capsys, algo, threads, expected):
+    calls = []
+    monkeypatch.setattr(train.th, "set_num_threads", calls.append)
+    args = ["--task", "speaker_listener", "--algo", algo, "-n", "64", "--n-envs", "2", "--eval-freq", "0"]
+    assert zoo(tmp_path, *args, *(["--threads", threads] if threads else [])) == 0
+    assert calls == [expected]

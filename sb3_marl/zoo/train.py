@@ -105,9 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--threads",
         type=int,
-        default=min(2, os.cpu_count() or 1),
-        help="torch threads (default: 2, or the cores if fewer; on 2 cores 2 threads update 1.2x (MADDPG) to 1.6x "
-        "(Rec-MADDPG) faster than 1; run parallel jobs with 1 each)",
+        default=None,
+        help="torch threads (default: 1 for MADDPG, whose small updates a second thread does not speed up; 2 for "
+        "Rec-MADDPG, or the cores if fewer; run parallel jobs with 1 each)",
     )
     parser.add_argument("-v", "--verbose", type=int, default=1, help="0: quiet, 1: info, 2: debug")
     return parser
@@ -187,7 +187,7 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
             raise UserError(f"{flag} must be >= 1, got {value}")
     if args.eval_episodes < 1:
         raise UserError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-    if args.threads < 1:
+    if args.threads is not None and args.threads < 1:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
     if args.log_interval < 1:
         raise UserError(f"--log-interval must be >= 1 env step, got {args.log_interval}")
@@ -320,10 +320,19 @@ def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
         raise UserError(f"hyperparameters for {run['algo']} on {run['task']}: {err}") from None
 
 
+def default_threads(algo: str) -> int:
+    """Torch threads of a single run without ``--threads``: on 2 cores a second thread speeds Rec-MADDPG's update
+    rounds up 1.4-1.6x and MADDPG's not at all (docs/benchmarks.md, "Threads")."""
+    return 1 if algo == "maddpg" else min(2, os.cpu_count() or 1)
+
+
 def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
-    th.set_num_threads(args.threads)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
     keep_freed_memory()
     run = resolve_run(args, parser)
+    if args.threads is None:
+        th.set_num_threads(default_threads(run["algo"]))
     run_dir, task, algo = run["run_dir"], run["task"], run["algo"]
     if run.get("finished"):
         print(f"run {run_dir} is already finished; nothing to do")
