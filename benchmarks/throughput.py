@@ -736,7 +736,8 @@ def matmul_gflops(device: str, size: int = 2048, repeats: int = 5) -> float:
 
 
 def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
-    """MADDPG rounds (thesis settings, agent models) against ``FLOPs / matmul rate``, eager and compiled."""
+    """MADDPG rounds (thesis settings, agent models) against ``FLOPs / matmul rate``, eager and compiled; the
+    ``th.mm`` of the rate timed in turn with the rounds, so that a slower phase of a noisy machine falls on both."""
     import torch as th
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -747,10 +748,11 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     # the models' CPU settings before the first large torch operation starts torch's worker threads
     flush_denormals()
     keep_freed_memory()
-    rate = matmul_gflops(args.device)
-    print(f"2048^3 th.mm: {rate:.1f} GFLOP/s ({args.threads} thread(s))")
-    print("| task | GFLOP a round | floor (ms) | round, eager (ms) | / floor | round, compiled (ms) | / floor |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    size = 2048
+    a, b = th.randn(size, size, device=args.device), th.randn(size, size, device=args.device)
+    print(f"2048^3 th.mm before the rounds: {matmul_gflops(args.device):.1f} GFLOP/s ({args.threads} thread(s))")
+    print("| task | GFLOP a round | th.mm GFLOP/s | floor (ms) | eager (ms) | / floor | compiled (ms) | / floor |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for task in args.tasks.split(","):
         policy, n_envs, hp = thesis_settings("maddpg", task, agent_models=True)
@@ -763,25 +765,34 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
         with FlopCounterMode(display=False) as counter:
             models[False].train(1, models[False].batch_size)
         gflop = counter.get_total_flops() / 1e9
-        med = alternated_medians(models, {"round": lambda m: m.train(1, m.batch_size)}, args.repeats, args.device)
+        timed = {**models, "mm": (a, b)}  # each timed part: a model's round or the th.mm of the rate
+
+        def run(part: Any) -> None:
+            th.mm(*part) if isinstance(part, tuple) else part.train(1, part.batch_size)
+
+        med = alternated_medians(timed, {"run": run}, args.repeats, args.device)
+        rate = 2 * size**3 / med[("mm", "run")] / 1e6  # GFLOP/s (med in ms)
         floor_ms = gflop / rate * 1000
         row = {
             "task": task,
             "gflop_per_round": gflop,
             "matmul_gflops": rate,
             "floor_ms": floor_ms,
-            "eager_round_ms": med[(False, "round")],
-            "compiled_round_ms": med[(True, "round")],
+            "eager_round_ms": med[(False, "run")],
+            "compiled_round_ms": med[(True, "run")],
         }
         row["eager_ratio"] = row["eager_round_ms"] / floor_ms
         row["compiled_ratio"] = row["compiled_round_ms"] / floor_ms
         rows.append(row)
         print(
-            f"| {task} | {gflop:.3f} | {floor_ms:.1f} | {row['eager_round_ms']:.1f} | {row['eager_ratio']:.1f}x | "
-            f"{row['compiled_round_ms']:.1f} | {row['compiled_ratio']:.1f}x |",
+            f"| {task} | {gflop:.3f} | {rate:.1f} | {floor_ms:.1f} | {row['eager_round_ms']:.1f} | "
+            f"{row['eager_ratio']:.1f}x | {row['compiled_round_ms']:.1f} | {row['compiled_ratio']:.1f}x |",
             flush=True,
         )
-    note = "matrix-product FLOPs of one eager round (torch.utils.flop_counter); medians of alternated rounds"
+    note = (
+        "matrix-product FLOPs of one eager round (torch.utils.flop_counter) over the 2048^3 th.mm rate; medians of "
+        "eager rounds, compiled rounds and th.mm timed in turn"
+    )
     return {"threads": args.threads, "device": args.device, "repeats": args.repeats, "note": note, "rows": rows}
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import glob
 import math
 import os
@@ -603,29 +604,87 @@ def test_at_most_one_log_table_per_vector_step(capsys):
 
 
 # -- the compiled agent-model step (issue 20) ---------------------------------------------------------------
-def test_compiled_agent_model_step_equals_the_eager_step_and_trains_alike():
-    """torch.compile of the closed-form agent-model step: losses, logits and every weight gradient equal the eager
-    step's on a trained model (float rounding), and a run with it stays within rounding of the eager run."""
-    from sb3_marl.maddpg.agent_models import closed_form_model_step, compiled_model_step
+@pytest.mark.parametrize("fused", [True, False])
+def test_the_written_out_adam_step_equals_torch_adam(fused):
+    """``adam_step_`` (the compiled agent-model round's optimizer step) against ``torch.optim.Adam`` itself over
+    several steps of changing gradients, from the state Adam creates (``_adam_state``) and from a later one."""
+    from sb3_marl.maddpg.agent_models import adam_step_
 
-    kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=3, other_act_tau=2.0)
+    gen = th.Generator().manual_seed(0)
+    params = [th.randn(3, 4, generator=gen), th.randn(5, generator=gen)]
+    theirs = [p.clone().requires_grad_(True) for p in params]
+    optimizer = th.optim.Adam(theirs, lr=3e-3, betas=(0.8, 0.99), eps=1e-6, fused=fused)
+    states = [(th.zeros_like(p), th.zeros_like(p), th.zeros(())) for p in params]
+    for _ in range(6):
+        grads = [th.randn(p.shape, generator=gen) * 10 ** th.randint(-3, 2, (), generator=gen) for p in params]
+        for q, g in zip(theirs, grads):
+            q.grad = g.clone()
+        optimizer.step()
+        adam_step_(params, grads, states, 3e-3, 0.8, 0.99, 1e-6)
+    for p, q, (exp_avg, exp_avg_sq, step) in zip(params, theirs, states):
+        state = optimizer.state[q]
+        th.testing.assert_close(p, q.detach(), atol=1e-7, rtol=1e-6)
+        th.testing.assert_close(exp_avg, state["exp_avg"], atol=1e-7, rtol=1e-6)
+        th.testing.assert_close(exp_avg_sq, state["exp_avg_sq"], atol=1e-9, rtol=1e-6)
+        assert step.item() == state["step"].item() == 6
+        assert not th.allclose(p, q.detach() + 1e-3)  # the steps moved the weights further than the tolerance
+
+
+def model_state(model: MADDPG) -> tuple:
+    """What an agent-model round changes: the models' weights, their optimizer state, the replay buffer's draws."""
+    policy = model.policy
+    trained = (policy.agent_models.state_dict(), policy.model_optimizer.state_dict())
+    return copy.deepcopy((trained, model.replay_buffer.rng.bit_generator.state))
+
+
+def set_model_state(model: MADDPG, state: tuple) -> None:
+    (weights, optimizer), rng = copy.deepcopy(state)  # load_state_dict keeps the tensors it is given: copies
+    model.policy.agent_models.load_state_dict(weights)
+    model.policy.model_optimizer.load_state_dict(optimizer)
+    model.replay_buffer.rng.bit_generator.state = rng
+
+
+@pytest.mark.parametrize("thesis_code_compat", [False, True])
+def test_compiled_agent_model_rounds_equal_the_eager_rounds(thesis_code_compat):
+    """The compiled round (graphs of MODEL_STEPS_PER_GRAPH steps with Adam written out; 7 steps: a graph of 5 and
+    one of 2) against the eager loop of closed-form steps and ``optimizer.step()``, from the same trained weights,
+    Adam state and draws under observation and action noise: the weights, Adam's state and the last step's batch,
+    losses and logits, over two rounds."""
+    from sb3_marl.maddpg.agent_models import MODEL_STEPS_PER_GRAPH
+
+    kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=7, other_act_tau=2.0)
+    model = small_model("spread", other_obs_sigma=0.5, thesis_code_compat=thesis_code_compat, **kwargs).learn(300)
+    assert 7 % MODEL_STEPS_PER_GRAPH != 0  # a shorter last graph too
+    start = model_state(model)
+    results = {}
+    for compiled in (False, True):
+        set_model_state(model, start)
+        model.compile_agent_models = compiled
+        for _ in range(2):
+            model._train_agent_models()
+        assert model._compile_fallback is None
+        results[compiled] = (model_state(model)[0], model._last_model_step)
+    (weights, optimizer), last = results[False]
+    (weights_c, optimizer_c), last_c = results[True]
+    for key in weights:
+        th.testing.assert_close(weights_c[key], weights[key], atol=1e-6, rtol=1e-5)
+        assert not th.allclose(weights[key], start[0][0][key])  # the rounds trained every layer
+    for k, state in optimizer["state"].items():
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            th.testing.assert_close(optimizer_c["state"][k][name], state[name], atol=1e-8, rtol=1e-4)
+    assert th.equal(last_c[0].obs, last[0].obs) and th.equal(last_c[0].actions, last[0].actions)
+    th.testing.assert_close(last_c[1], last[1], atol=1e-6, rtol=1e-5)
+    th.testing.assert_close(last_c[2], last[2], atol=1e-5, rtol=1e-5)
+
+
+def test_a_compiled_run_trains_as_the_eager_run():
+    # 7 steps a round: the graphs of the test above (compiled once per process)
+    kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=7, other_act_tau=2.0)
     eager = small_model("spread", **kwargs).learn(300)
     compiled = small_model("spread", compile_agent_models=True, **kwargs).learn(300)
     assert compiled._compile_fallback is None
     for p, q in zip(eager.policy.parameters(), compiled.policy.parameters()):
         th.testing.assert_close(q, p, atol=1e-5, rtol=1e-4)  # many rounds of float rounding apart, not more
-    policy, batch = eager.policy, eager._sample_model_batch()
-    weights = th.rand(len(policy.model_pairs)) + 0.5
-    args = (policy.agent_models, policy.model_layout, policy.model_obs(batch.obs), policy.model_targets(batch.actions))
-    with th.no_grad():
-        want = closed_form_model_step(*args, 1e-3, 1.0, weights)
-        got = compiled_model_step()(*args, 1e-3, 1.0, weights)
-    th.testing.assert_close(got[0], want[0], atol=1e-6, rtol=1e-5)
-    th.testing.assert_close(got[1], want[1], atol=1e-6, rtol=1e-5)
-    for (gw, gb), (ww, wb) in zip(got[2], want[2]):
-        th.testing.assert_close(gw, ww, atol=1e-6, rtol=1e-5)
-        th.testing.assert_close(gb, wb, atol=1e-6, rtol=1e-5)
-    assert any(w.abs().max() > 0 for w, _ in want[2])  # gradients that could differ
 
 
 def test_a_failed_compilation_is_announced_and_the_step_runs_eagerly(monkeypatch):
@@ -634,7 +693,7 @@ def test_a_failed_compilation_is_announced_and_the_step_runs_eagerly(monkeypatch
     def no_compiler(*args, **kwargs):
         raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
 
-    monkeypatch.setattr(agent_models_module, "compiled_model_step", lambda: no_compiler)
+    monkeypatch.setattr(agent_models_module, "compiled_model_steps", lambda: no_compiler)
     kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=2)
     with pytest.warns(UserWarning, match=r"torch.compile failed \(RuntimeError: InvalidCxxCompiler.*run eagerly"):
         fallback = small_model("spread", compile_agent_models=True, **kwargs).learn(200)
@@ -643,8 +702,37 @@ def test_a_failed_compilation_is_announced_and_the_step_runs_eagerly(monkeypatch
     assert th.equal(flat_params(fallback.policy), flat_params(eager.policy))  # exactly the eager step
     with pytest.warns(UserWarning, match="only the closed-form step"):
         small_model("spread", compile_agent_models=True, policy_kwargs={"activation_fn": th.nn.Tanh}, **kwargs)
+    for option, match in (({"weight_decay": 0.1}, "weight_decay=0.1"), ({"amsgrad": True}, "amsgrad=True")):
+        with pytest.warns(UserWarning, match=f"the agent-model optimizer's {match} \\(the compiled step"):
+            small_model("spread", compile_agent_models=True, policy_kwargs={"optimizer_kwargs": option}, **kwargs)
     with pytest.raises(ValueError, match="compile_agent_models must be True or False"):
         small_model("spread", compile_agent_models="yes")
+
+
+def test_a_graph_failing_mid_round_hands_the_rest_of_the_round_to_the_eager_steps(monkeypatch):
+    """The first graph of a round runs, the second fails to compile: its steps and the later rounds run eagerly,
+    continuing from the first graph's weights and Adam state (so the run stays within rounding of the eager run)."""
+    import sb3_marl.maddpg.agent_models as agent_models_module
+
+    calls = []
+
+    def second_call_fails(*args):
+        calls.append(len(args[2]))
+        if len(calls) == 2:
+            raise RuntimeError("inductor: lowering failed")
+        return agent_models_module.closed_form_model_steps(*args)
+
+    monkeypatch.setattr(agent_models_module, "compiled_model_steps", lambda: second_call_fails)
+    kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=8)
+    with pytest.warns(UserWarning, match="inductor: lowering failed"):
+        mixed = small_model("spread", compile_agent_models=True, **kwargs).learn(300)
+    assert calls == [5, 3]  # then no more graphs
+    eager = small_model("spread", **kwargs).learn(300)
+    th.testing.assert_close(flat_params(mixed.policy), flat_params(eager.policy), atol=1e-5, rtol=1e-4)
+    assert (
+        mixed.policy.model_optimizer.state_dict()["state"][0]["step"]
+        == eager.policy.model_optimizer.state_dict()["state"][0]["step"]
+    )
 
 
 def test_a_round_of_agent_model_batches_drawn_at_once_equals_one_draw_per_step():

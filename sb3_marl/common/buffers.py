@@ -41,6 +41,39 @@ class MultiAgentSamples(NamedTuple):
     mask: th.Tensor | None = None  # (B, L, 1) for episodes
 
 
+def batch_of(whole: MultiAgentSamples, k: int, n_batches: int) -> MultiAgentSamples:
+    """Batch ``k`` of transitions ``whole`` cut into ``n_batches`` equal successive batches, a copy with its own
+    storage (as one draw's: the same memory alignment, so the same float results)."""
+    size = whole.rewards.shape[0] // n_batches
+
+    def cut(x: th.Tensor, dim: int) -> th.Tensor:
+        return x.narrow(dim, k * size, size).clone()
+
+    return MultiAgentSamples(
+        obs=cut(whole.obs, 1),
+        actions=cut(whole.actions, 1),
+        next_obs=cut(whole.next_obs, 1),
+        rewards=cut(whole.rewards, 0),
+        terminated=cut(whole.terminated, 0),
+    )
+
+
+def split_batches(whole: MultiAgentSamples, n_batches: int) -> list[MultiAgentSamples]:
+    """Every :func:`batch_of` ``whole``."""
+    return [batch_of(whole, k, n_batches) for k in range(n_batches)]
+
+
+def join_batches(batches: list[MultiAgentSamples]) -> MultiAgentSamples:
+    """Transitions one after the other in one batch (the inverse of :func:`split_batches`)."""
+    return MultiAgentSamples(
+        obs=th.cat([b.obs for b in batches], dim=1),
+        actions=th.cat([b.actions for b in batches], dim=1),
+        next_obs=th.cat([b.next_obs for b in batches], dim=1),
+        rewards=th.cat([b.rewards for b in batches]),
+        terminated=th.cat([b.terminated for b in batches]),
+    )
+
+
 class MultiAgentReplayBuffer(BaseBuffer):
     """FIFO episodic replay of joint transitions.
 
@@ -276,24 +309,16 @@ class MultiAgentReplayBuffer(BaseBuffer):
         """Transitions from the most recent ``window`` ones (agent-model training, Algorithm 4 / eq 3.7)."""
         return self.transitions(*self.recent_coords(batch_size, window))
 
+    def sample_recent_round(self, n_batches: int, batch_size: int, window: int) -> MultiAgentSamples:
+        """``n_batches`` successive :meth:`sample_recent` batches drawn at once (the same draws in the same order),
+        as one batch of ``n_batches * batch_size`` transitions: batch k is entries ``k * batch_size`` to
+        ``(k + 1) * batch_size - 1`` (:func:`split_batches`). One gather and one host-to-device copy for a whole
+        round of agent-model steps instead of one per step."""
+        return self.transitions(*self.recent_coords(n_batches * batch_size, window))
+
     def sample_recent_batches(self, n_batches: int, batch_size: int, window: int) -> list[MultiAgentSamples]:
-        """``n_batches`` successive :meth:`sample_recent` batches drawn at once (the same draws in the same order):
-        one gather and one host-to-device copy for a whole round of agent-model steps instead of one per step."""
-        whole = self.transitions(*self.recent_coords(n_batches * batch_size, window))
-
-        def part(k: int) -> MultiAgentSamples:
-            def cut(x: th.Tensor, dim: int) -> th.Tensor:
-                return x.narrow(dim, k * batch_size, batch_size).clone()  # own, aligned storage, as one draw's
-
-            return MultiAgentSamples(
-                obs=cut(whole.obs, 1),
-                actions=cut(whole.actions, 1),
-                next_obs=cut(whole.next_obs, 1),
-                rewards=cut(whole.rewards, 0),
-                terminated=cut(whole.terminated, 0),
-            )
-
-        return [part(k) for k in range(n_batches)]
+        """:meth:`sample_recent_round` cut into its ``n_batches`` batches."""
+        return split_batches(self.sample_recent_round(n_batches, batch_size, window), n_batches)
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         if self.device.type == "cuda":  # through pinned memory, without blocking the host

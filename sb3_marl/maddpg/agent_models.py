@@ -9,9 +9,10 @@ Eq 2.27 is written three times, each the reference of the next and all tested eq
 :meth:`AgentModels._agent_model_losses` (all models in one stacked pass, autograd) and
 :meth:`AgentModels._agent_model_grads` (the same losses with their gradients in closed form, which the 20 small
 steps of a round run fastest with). :meth:`AgentModels._train_agent_models` picks the closed form where it holds
-(every modelled action a simplex, ReLU networks) and autograd otherwise; under ``compile_agent_models`` the closed
-form (:func:`closed_form_model_step`) runs as one compiled graph (:func:`compiled_model_step`), its eager self the
-reference and the fallback.
+(every modelled action a simplex, ReLU networks) and autograd otherwise. Under ``compile_agent_models`` the round's
+steps run as compiled graphs of :data:`MODEL_STEPS_PER_GRAPH` steps each, every step's closed form followed by
+``torch.optim.Adam``'s update written out (:func:`closed_form_model_steps`, :func:`compiled_model_steps`); the eager
+loop of :func:`closed_form_model_step` and ``optimizer.step()`` is their reference and fallback.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_marl.common.buffers import MultiAgentSamples
+from sb3_marl.common.buffers import MultiAgentSamples, batch_of, join_batches, split_batches
 from sb3_marl.common.distributions import (
     argmax_agreement_split,
     categorical_entropy_split,
@@ -60,16 +61,89 @@ def closed_form_model_step(
     return losses, logits, models.relu_grads(inputs, grad)
 
 
-_compiled_model_step: Callable[..., Any] | None = None
+#: agent-model steps per compiled graph: the steps of a graph share its fixed costs (call, guards, no optimizer
+#: Python), and a longer graph compiles for longer (the choice measured: docs/benchmarks.md)
+MODEL_STEPS_PER_GRAPH = 5
+
+AdamState = tuple[th.Tensor, th.Tensor, th.Tensor]  # (exp_avg, exp_avg_sq, step) of one parameter
 
 
-def compiled_model_step() -> Callable[..., Any]:
-    """:func:`closed_form_model_step` through ``torch.compile`` (inductor), made once per process: every model of
-    the same sizes reuses its graph, so the compilation (seconds) is paid once, at the first step."""
-    global _compiled_model_step
-    if _compiled_model_step is None:
-        _compiled_model_step = th.compile(closed_form_model_step, dynamic=False)
-    return _compiled_model_step
+def adam_step_(
+    params: list[th.Tensor],
+    grads: list[th.Tensor],
+    states: list[AdamState],
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+) -> None:
+    """``torch.optim.Adam``'s update (no weight decay, no amsgrad, minimizing) written with tensor operations, in
+    place on the parameters and their states, so that it compiles into the same graph as the gradients."""
+    for param, grad, (exp_avg, exp_avg_sq, step) in zip(params, grads, states):
+        step.add_(1)
+        exp_avg.lerp_(grad, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        bias_correction1 = 1 - beta1**step
+        bias_correction2_sqrt = (1 - beta2**step).sqrt()
+        param.sub_(lr * (exp_avg / bias_correction1) / (exp_avg_sq.sqrt() / bias_correction2_sqrt + eps))
+
+
+def closed_form_model_steps(
+    models: StackedMLP,
+    layout: SegmentedSimplex,
+    model_obs: th.Tensor,
+    targets: th.Tensor,
+    entropy_coef: float,
+    temperature: float,
+    member_weights: th.Tensor,
+    adam_states: list[AdamState],
+    lr: float,
+    betas: tuple[float, float],
+    eps: float,
+) -> tuple[th.Tensor, th.Tensor]:
+    """``len(model_obs)`` successive agent-model steps, each :func:`closed_form_model_step` then Adam
+    (:func:`adam_step_`), updating the models' weights and ``adam_states`` in place: what the eager loop of
+    :func:`closed_form_model_step` and ``optimizer.step()`` does, as one function to compile.
+
+    :param model_obs: ``(steps, pairs, B, obs_max)``: step k's :func:`closed_form_model_step` input
+    :param targets: ``(steps, B, sum dims)``
+    :param adam_states: of the models' parameters in ``weights[0], biases[0], weights[1], ...`` order
+    :return: the last step's losses and logits
+    """
+    params = [p for layer in zip(models.weights, models.biases) for p in layer]
+    for k in range(model_obs.shape[0]):
+        losses, logits, grads = closed_form_model_step(
+            models, layout, model_obs[k], targets[k], entropy_coef, temperature, member_weights
+        )
+        adam_step_(params, [g for layer in grads for g in layer], adam_states, lr, betas[0], betas[1], eps)
+    return losses, logits
+
+
+_compiled_model_steps: Callable[..., Any] | None = None
+
+
+def compiled_model_steps() -> Callable[..., Any]:
+    """:func:`closed_form_model_steps` through ``torch.compile`` (inductor), made once per process: every model of
+    the same sizes reuses its graphs, so the compilation (seconds) is paid once, at the first round."""
+    global _compiled_model_steps
+    if _compiled_model_steps is None:
+        _compiled_model_steps = th.compile(closed_form_model_steps, dynamic=False)
+    return _compiled_model_steps
+
+
+def adam_options_unsupported(optimizer: th.optim.Optimizer) -> str | None:
+    """Why :func:`adam_step_` cannot stand in for ``optimizer.step()`` (``None`` where it can)."""
+    if type(optimizer) is not th.optim.Adam:
+        return f"the agent-model optimizer is {type(optimizer).__name__}, the compiled step writes out Adam's update"
+    if len(optimizer.param_groups) != 1:
+        return "the agent-model optimizer has several parameter groups"
+    group = optimizer.param_groups[0]
+    for option, plain in (("weight_decay", 0), ("amsgrad", False), ("maximize", False), ("differentiable", False)):
+        if group.get(option, plain) != plain:
+            return f"the agent-model optimizer's {option}={group[option]!r} (the compiled step: {option}={plain!r})"
+    if isinstance(group["lr"], th.Tensor):
+        return "the agent-model optimizer's learning rate is a tensor"
+    return None
 
 
 class AgentModels:
@@ -163,26 +237,68 @@ class AgentModels:
         policy = self.policy
         layout = policy.model_layout.to(batch.obs.device)
         scales = self._model_loss_scales() if scales is None else scales
-        step = self._model_step_function()
         with th.no_grad():
             inputs = (policy.model_obs(batch.obs), policy.model_targets(batch.actions))
             args = (self.model_entropy_coef, self._model_temperature, trained * scales)
-            try:
-                losses, logits, grads = step(policy.agent_models, layout, *inputs, *args)
-            except Exception as err:  # noqa: BLE001 (compilation failed: no C++ compiler, unsupported platform, ...)
-                if step is closed_form_model_step:
-                    raise
-                self._run_eagerly(f"torch.compile failed ({type(err).__name__}: {str(err).strip().splitlines()[0]})")
-                losses, logits, grads = closed_form_model_step(policy.agent_models, layout, *inputs, *args)
+            losses, logits, grads = closed_form_model_step(policy.agent_models, layout, *inputs, *args)
         policy.agent_models.set_grads(grads)
         return losses * scales, logits
 
-    def _model_step_function(self) -> Callable[..., Any]:
-        """:func:`closed_form_model_step`, compiled into one graph under ``compile_agent_models`` (its reference
-        twin, the eager function, is what runs otherwise or when compilation is not possible)."""
-        if not getattr(self, "compile_agent_models", False) or self._compile_fallback is not None:
-            return closed_form_model_step
-        return compiled_model_step()
+    def _compiles_model_steps(self) -> bool:
+        """Whether the rounds run as compiled graphs (``compile_agent_models``, no fallback yet)."""
+        return getattr(self, "compile_agent_models", False) and self._compile_fallback is None
+
+    def _sample_model_round(self) -> MultiAgentSamples:
+        """:meth:`_sample_model_batches` as one batch (batch k: entries ``k * model_batch_size`` on)."""
+        if self.thesis_code_compat:
+            return join_batches(self._sample_model_batches())
+        return self.replay_buffer.sample_recent_round(
+            self.model_gradient_steps, self.model_batch_size, self.model_window
+        )
+
+    def _adam_state(self, param: th.Tensor) -> AdamState:
+        """The model optimizer's state of ``param`` for :func:`adam_step_`, created as Adam creates it at its first
+        step where it has none yet."""
+        state = self.policy.model_optimizer.state[param]
+        if not state:
+            state["step"] = th.zeros((), dtype=th.float32, device=param.device)
+            state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+        return state["exp_avg"], state["exp_avg_sq"], state["step"]
+
+    def _compiled_model_round(
+        self, trained: th.Tensor, scales: th.Tensor
+    ) -> tuple[MultiAgentSamples, th.Tensor, th.Tensor]:
+        """The round's ``model_gradient_steps`` steps as :func:`compiled_model_steps` graphs of
+        :data:`MODEL_STEPS_PER_GRAPH` steps, on the draws of :meth:`_sample_model_batches`. Where a graph does not
+        compile, the round goes on eagerly from its first step (and so do the later rounds).
+
+        :return: the last step's batch, losses and logits (as :meth:`_agent_model_grads`)
+        """
+        policy, optimizer = self.policy, self.policy.model_optimizer
+        models, steps, size = policy.agent_models, self.model_gradient_steps, self.model_batch_size
+        whole = self._sample_model_round()
+        with th.no_grad():
+            model_obs = policy.model_obs(whole.obs)  # (pairs, steps * B, obs_max) -> (steps, pairs, B, obs_max)
+            model_obs = model_obs.reshape(len(model_obs), steps, size, -1).movedim(1, 0).contiguous()
+            targets = policy.model_targets(whole.actions).reshape(steps, size, -1)
+        group = optimizer.param_groups[0]
+        states = [self._adam_state(p) for layer in zip(models.weights, models.biases) for p in layer]
+        adam = (states, group["lr"], group["betas"], group["eps"])
+        args = (self.model_entropy_coef, self._model_temperature, trained * scales, *adam)
+        for start in range(0, steps, MODEL_STEPS_PER_GRAPH):
+            part = slice(start, start + MODEL_STEPS_PER_GRAPH)
+            try:
+                with th.no_grad():
+                    step = compiled_model_steps()
+                    losses, logits = step(models, policy.model_layout, model_obs[part], targets[part], *args)
+            except Exception as err:  # noqa: BLE001 (compilation failed: no C++ compiler, unsupported platform, ...)
+                self._run_eagerly(f"torch.compile failed ({type(err).__name__}: {str(err).strip().splitlines()[0]})")
+                for batch in split_batches(whole, steps)[start:]:
+                    losses, logits = self._agent_model_grads(batch, trained, scales)
+                    optimizer.step()
+                return batch, losses, logits
+        return batch_of(whole, steps - 1, steps), losses * scales, logits
 
     def _run_eagerly(self, reason: str) -> None:
         """Give up compiling the agent-model step, and say why (once)."""
@@ -204,14 +320,17 @@ class AgentModels:
         trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32, device=self.device)
         closed_form = policy.all_simplex and isinstance(policy.agent_models.activation, th.nn.ReLU)
         scales = self._model_loss_scales()  # once a round, not once a step
-        for batch in self._sample_model_batches():
-            if closed_form:
-                losses, logits = self._agent_model_grads(batch, trained, scales)
-            else:
-                losses, logits = self._agent_model_losses(batch)
-                policy.model_optimizer.zero_grad()
-                (losses * trained).sum().backward()
-            policy.model_optimizer.step()
+        if closed_form and self._compiles_model_steps():
+            batch, losses, logits = self._compiled_model_round(trained, scales)
+        else:  # the reference: one step at a time, torch's optimizer
+            for batch in self._sample_model_batches():
+                if closed_form:
+                    losses, logits = self._agent_model_grads(batch, trained, scales)
+                else:
+                    losses, logits = self._agent_model_losses(batch)
+                    policy.model_optimizer.zero_grad()
+                    (losses * trained).sum().backward()
+                policy.model_optimizer.step()
         # the statistics only feed the logs: kept for the next dump (:meth:`_agent_model_stats`), not computed here
         self._last_model_step = (batch, losses.detach(), logits.detach(), pairs)
 

@@ -31,7 +31,7 @@ from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm, positive_fl
 from sb3_marl.common.stacked import StackedMLP
 from sb3_marl.common.utils import flush_denormals, keep_freed_memory
 from sb3_marl.maddpg import thesis_code
-from sb3_marl.maddpg.agent_models import AgentModels
+from sb3_marl.maddpg.agent_models import AgentModels, adam_options_unsupported
 from sb3_marl.maddpg.policies import CRITIC_INPUTS, MADDPGPolicy, MlpPolicy
 
 
@@ -72,11 +72,12 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         memory (:func:`~sb3_marl.common.utils.keep_freed_memory`); what each gains: docs/performance.md. Both change
         the whole process, not only this model; results change only below 1.2e-38. ``False`` leaves the process as
         it is
-    :param compile_agent_models: run the agent-model step (eq 2.27, every model at once, in closed form) as one
-        ``torch.compile`` graph: faster for long runs, once its compilation (seconds, once per process) is paid; the
-        same results as the eager step to float rounding. Where it cannot compile (no C++ compiler, a device other
-        than the CPU, actions that are not all simplices), the step runs eagerly and a warning says why. The zoo
-        turns it on for runs of at least 300,000 env steps
+    :param compile_agent_models: run a round's agent-model steps (eq 2.27, every model at once, in closed form,
+        each with its Adam step) as ``torch.compile`` graphs of several steps: faster for long runs, once their
+        compilation (seconds, once per process) is paid; the same results as the eager steps to float rounding.
+        Where it cannot compile (no C++ compiler, a device other than the CPU, actions that are not all simplices,
+        Adam options the graphs do not write out), the steps run eagerly and a warning says why. The zoo turns it
+        on for runs of at least 300,000 env steps
     :param stats_window_size: episodes in the rollout statistics
     :param tensorboard_log: TensorBoard log folder
     :param verbose: 0, 1 or 2
@@ -406,6 +407,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
                 self._run_eagerly(f"the step compiles on the CPU only (device {self.device})")
             elif not (self.policy.all_simplex and isinstance(self.policy.agent_models.activation, th.nn.ReLU)):
                 self._run_eagerly("only the closed-form step (every action a simplex, ReLU networks) compiles")
+            elif (reason := adam_options_unsupported(self.policy.model_optimizer)) is not None:
+                self._run_eagerly(reason)
         self.train_freq = TrainFreq(
             int(self.train_freq if isinstance(self.train_freq, int) else self.train_freq.frequency),
             TrainFrequencyUnit.STEP,
