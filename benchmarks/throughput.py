@@ -477,12 +477,15 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
     th.set_num_threads(args.threads)
     keep_freed_memory()
     rows = []
-    print("| task | floor: LSTM passes (ms) | whole round (ms) | round / floor |")
-    print("|---|---:|---:|---:|")
+    print("| task | floor: LSTM passes (ms) | whole round (ms) | round / floor | round, compiled (ms) | / floor |")
+    print("|---|---:|---:|---:|---:|---:|")
     for task in TASKS:
-        model = RecMADDPG("MlpLstm", task, seed=0, device=args.device)
-        model.learn(model.learning_starts)
-        models = {"default": model}
+        models = {}  # the default (eager) model and one with the agent-model rounds compiled, as the zoo's long runs
+        for name, compiled in (("default", False), ("compiled", True)):
+            model = RecMADDPG("MlpLstm", task, seed=0, device=args.device, compile_agent_models=compiled)
+            model.learn(model.learning_starts)
+            models[name] = model
+        model = models["default"]
         batch = model._sample_batch(model.batch_size)
 
         def floor(model, batch=batch) -> None:
@@ -496,17 +499,24 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
             StackedRecurrent(policy.critics).states(inputs)
 
         parts = {"floor": floor, "round": lambda m: m.train(1, m.batch_size)}
-        for part in parts.values():  # warm-up
-            part(model)
+        for warm in models.values():  # warm-up (the compiled model compiles here)
+            for part in parts.values():
+                part(warm)
         med = alternated_medians(models, parts, args.repeats, args.device)
         row = {
             "task": task,
             "floor_ms": med[("default", "floor")],
             "round_ms": med[("default", "round")],
+            "compiled_round_ms": med[("compiled", "round")],
         }
         row["ratio"] = row["round_ms"] / row["floor_ms"]
+        row["compiled_ratio"] = row["compiled_round_ms"] / row["floor_ms"]
         rows.append(row)
-        print(f"| {task} | {row['floor_ms']:.1f} | {row['round_ms']:.1f} | {row['ratio']:.2f} |", flush=True)
+        print(
+            f"| {task} | {row['floor_ms']:.1f} | {row['round_ms']:.1f} | {row['ratio']:.2f} | "
+            f"{row['compiled_round_ms']:.1f} | {row['compiled_ratio']:.2f} |",
+            flush=True,
+        )
     return {
         "threads": args.threads,
         "device": args.device,
