@@ -1,6 +1,8 @@
 # The thesis campaign (issue 21): its decisive cells at the thesis settings, 1.5M env steps, 3 seeds, in the
 # order of what they decide. Run, resume and report with benchmarks/campaign.py (it calls sb3_marl.zoo.sweep).
-zoo_args: [--eval-episodes, "50"]
+# The agent models run eagerly, as the campaign's first runs did (code 0cf2f4b, before the compiled rounds): main's
+# eager path gives their numbers bit for bit (docs/results/thesis/README.md); the compiled one only to float rounding.
+zoo_args: [--eval-episodes, "50", -params, "compile_agent_models:False"]
 groups:
   # 1. the main obs-noise finding: Rec-MADDPG better at sigma 0.5-0.6, MADDPG better at >= 0.8 (Table B.1)
   - {tasks: [speaker_listener], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_obs_sigma: [0.6, 1.0], skip_no_noise: true}
