@@ -585,6 +585,16 @@ def test_long_runs_compile_the_agent_model_step_short_ones_do_not(tmp_path):
     assert os.listdir(tmp_path) == []  # resolving a run writes nothing
 
 
+def test_a_compiling_run_says_so_in_its_header_and_an_eager_one_does_not(tmp_path, capsys):
+    # no update round within 200 env steps: nothing compiles, only the header is under test
+    common = ["--task", "spread", "--algo", "maddpg", "-n", "200", "--eval-freq", "0", "-f", str(tmp_path / "logs")]
+    params = ["-params", "learning_starts:100000", "n_envs:2"]
+    assert train.main([*common, "--run-name", "c", *params, "compile_agent_models:True"]) == 0
+    assert "Agent models: compiled update rounds" in capsys.readouterr().out
+    assert train.main([*common, "--run-name", "e", *params, "compile_agent_models:False"]) == 0
+    assert "Agent models:" not in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     ("algo", "threads", "expected"),
     [

@@ -421,6 +421,11 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         print(f"Logs: {run_dir}")
         print(f"TensorBoard: tensorboard --logdir {run['tensorboard_root']}")
         print(f"Env: {env_backend_line(env, backend, hp.get('env_wrapper'))}; device: {model.device}")
+        if getattr(model, "compile_agent_models", False) and model._compile_fallback is None:
+            print(
+                "Agent models: compiled update rounds (torch.compile); the first round compiles them, up to a "
+                "minute on a machine that has not compiled them before (-params compile_agent_models:False: eager)"
+            )
         if found:
             print(f"Resuming from the checkpoint at {found[0]:,} env steps")
     if found and not (state["exact"] and state["envs"] is not None) and args.verbose >= 0:
