@@ -729,22 +729,6 @@ def bench_sampling(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # -- 9. the MADDPG round against its arithmetic floor (issue 20) ---------------------------------------------------
-def matmul_gflops(device: str, size: int = 2048, repeats: int = 5) -> float:
-    """GFLOP/s of a ``size``^3 ``th.mm`` (the median of ``repeats``): the rate the floor assumes."""
-    import torch as th
-
-    a, b = th.randn(size, size, device=device), th.randn(size, size, device=device)
-    th.mm(a, b)  # warm-up
-    times = []
-    for _ in range(repeats):
-        synchronize(device)
-        start = time.perf_counter()
-        th.mm(a, b)
-        synchronize(device)
-        times.append(time.perf_counter() - start)
-    return 2 * size**3 / float(np.median(times)) / 1e9
-
-
 def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     """MADDPG rounds (thesis settings, agent models) against ``FLOPs / matmul rate``, eager and compiled; the
     ``th.mm`` of the rate timed in turn with the rounds, so that a slower phase of a noisy machine falls on both."""
@@ -758,9 +742,9 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     # the models' CPU settings before the first large torch operation starts torch's worker threads
     flush_denormals()
     keep_freed_memory()
-    size = 2048
+    size = 2048  # the th.mm whose rate the floor assumes
     a, b = th.randn(size, size, device=args.device), th.randn(size, size, device=args.device)
-    print(f"2048^3 th.mm before the rounds: {matmul_gflops(args.device):.1f} GFLOP/s ({args.threads} thread(s))")
+    print(f"{args.threads} thread(s)")
     print("| task | GFLOP a round | th.mm GFLOP/s | floor (ms) | eager (ms) | / floor | compiled (ms) | / floor |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
@@ -775,12 +759,9 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
         with FlopCounterMode(display=False) as counter:
             models[False].train(1, models[False].batch_size)
         gflop = counter.get_total_flops() / 1e9
-        timed = {**models, "mm": (a, b)}  # each timed part: a model's round or the th.mm of the rate
-
-        def run(part: Any) -> None:
-            th.mm(*part) if isinstance(part, tuple) else part.train(1, part.batch_size)
-
-        med = alternated_medians(timed, {"run": run}, args.repeats, args.device)
+        timed = {key: (lambda m=m: m.train(1, m.batch_size)) for key, m in models.items()}
+        timed["mm"] = lambda: th.mm(a, b)
+        med = alternated_medians(timed, {"run": lambda part: part()}, args.repeats, args.device)
         rate = 2 * size**3 / med[("mm", "run")] / 1e6  # GFLOP/s (med in ms)
         floor_ms = gflop / rate * 1000
         row = {

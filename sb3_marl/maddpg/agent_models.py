@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_marl.common.buffers import MultiAgentSamples, batch_of, join_batches, split_batches
+from sb3_marl.common.buffers import MultiAgentSamples, batch_of, join_batches
 from sb3_marl.common.distributions import (
     argmax_agreement_split,
     categorical_entropy_split,
@@ -294,7 +294,8 @@ class AgentModels:
                     losses, logits = step(models, policy.model_layout, model_obs[part], targets[part], *args)
             except Exception as err:  # noqa: BLE001 (compilation failed: no C++ compiler, unsupported platform, ...)
                 self._run_eagerly(f"torch.compile failed ({type(err).__name__}: {str(err).strip().splitlines()[0]})")
-                for batch in split_batches(whole, steps)[start:]:
+                for k in range(start, steps):
+                    batch = batch_of(whole, k, steps)
                     losses, logits = self._agent_model_grads(batch, trained, scales)
                     optimizer.step()
                 return batch, losses, logits
