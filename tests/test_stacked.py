@@ -13,7 +13,7 @@ from sb3_marl.common.distributions import (
     relaxed_log_prob_split,
     softmax_split,
 )
-from sb3_marl.common.stacked import SegmentedSimplex, StackedMLP
+from sb3_marl.common.stacked import NARROW_OUTPUT_MAX, NARROW_ROWS_MIN, SegmentedSimplex, StackedMLP, affine
 
 IN_DIMS, OUT_DIMS, ARCH = (3, 11, 7), (3, 5, 8), (16, 16)
 
@@ -45,6 +45,72 @@ def test_stacked_mlp_members_equal_plain_mlps():
     assert stack[1].in_features == 11 and stack[1].out_features == 5
     with pytest.raises(IndexError):
         stack[3]
+
+
+@pytest.mark.parametrize(
+    ("rows", "width"),
+    [
+        (NARROW_ROWS_MIN, 1),
+        (1024, 5),
+        (300, NARROW_OUTPUT_MAX),
+        (1024, NARROW_OUTPUT_MAX + 1),
+        (NARROW_ROWS_MIN - 1, 1),
+    ],
+)
+@pytest.mark.parametrize("input_grad", [True, False])
+def test_affine_equals_baddbmm_in_values_and_gradients(rows, width, input_grad):
+    """The narrow layers' transposed products (forward, weight gradient) and the plain path against
+    ``th.baddbmm`` and autograd, in float64, with and without a gradient for the input."""
+    th.manual_seed(rows + width)
+    x = th.randn(3, rows, 64, dtype=th.float64, requires_grad=input_grad)
+    weight = th.randn(3, 64, width, dtype=th.float64, requires_grad=True)
+    bias = th.randn(3, width, dtype=th.float64, requires_grad=True)
+    grad_out = th.randn(3, rows, width, dtype=th.float64)
+    out = affine(x, weight, bias)
+    narrow = width <= NARROW_OUTPUT_MAX and rows >= NARROW_ROWS_MIN
+    assert (type(out.grad_fn).__name__ == "_NarrowAffineBackward") == narrow
+    assert out.is_contiguous()
+    grads = th.autograd.grad(out, [x, weight, bias] if input_grad else [weight, bias], grad_out)
+
+    x_ref, weight_ref, bias_ref = (t.detach().clone().requires_grad_() for t in (x, weight, bias))
+    expected = th.baddbmm(bias_ref.unsqueeze(1), x_ref, weight_ref)
+    expected_grads = th.autograd.grad(expected, [x_ref, weight_ref, bias_ref], grad_out)
+    th.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
+    for got, want in zip(grads, expected_grads if input_grad else expected_grads[1:]):
+        assert got.shape == want.shape
+        th.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_stacked_mlp_members_equal_plain_mlps_through_the_narrow_output_layer():
+    """With enough rows the last layer (outputs of 3, 5 and 8) takes the transposed product: members still equal
+    their plain MLPs, in values and in every weight's gradient, and the padded outputs stay zero."""
+    th.manual_seed(2)
+    stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
+    inputs = [th.randn(2 * NARROW_ROWS_MIN, d) for d in IN_DIMS]
+    out = stack(stack.pad_inputs(inputs))
+    assert type(out.grad_fn).__name__ != "BaddbmmBackward0"
+    weights = th.randn(out.shape)
+    for g in range(len(IN_DIMS)):
+        weights[g, :, OUT_DIMS[g] :] = 0  # no loss reads the padded outputs
+    (out * weights).sum().backward()
+    for g, x in enumerate(inputs):
+        plain = _plain_mlp(stack, g)
+        expected = plain(x)
+        th.testing.assert_close(out[g, :, : OUT_DIMS[g]], expected, rtol=1e-5, atol=1e-6)
+        assert th.all(out[g, :, OUT_DIMS[g] :] == 0)
+        (expected * weights[g, :, : OUT_DIMS[g]]).sum().backward()
+        linears = [m for m in plain if isinstance(m, nn.Linear)]
+        for k, linear in enumerate(linears):
+            th.testing.assert_close(
+                stack.weights[k].grad[g, : linear.in_features, : linear.out_features],
+                linear.weight.grad.T,
+                rtol=1e-4,
+                atol=1e-5,
+            )
+            th.testing.assert_close(
+                stack.biases[k].grad[g, : linear.out_features], linear.bias.grad, rtol=1e-4, atol=1e-5
+            )
+        assert th.all(stack.weights[-1].grad[g, :, OUT_DIMS[g] :] == 0)  # no gradient into the padding
 
 
 def test_padding_gets_no_gradient_and_adam_keeps_it_zero():

@@ -50,6 +50,47 @@ def _log_softmax(z: th.Tensor) -> th.Tensor:
     return z - _exp(z).sum(-1, keepdim=True).log()
 
 
+#: output widths up to this many columns take :func:`affine`'s transposed product on the CPU, from this many rows
+NARROW_OUTPUT_MAX = 8
+NARROW_ROWS_MIN = 64
+
+
+def _transposed_bmm(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+    """``a @ b`` computed as ``(b^T a^T)^T``, contiguous."""
+    return th.bmm(b.transpose(1, 2), a.transpose(1, 2)).transpose(1, 2).contiguous()
+
+
+class _NarrowAffine(th.autograd.Function):
+    """``bias + x @ weight`` where ``weight`` has few columns: the forward product and the weight's gradient as
+    transposed products (the narrow side first), the input's gradient as it is."""
+
+    @staticmethod
+    def forward(ctx: th.autograd.function.FunctionCtx, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+        ctx.save_for_backward(x, weight)
+        return _transposed_bmm(x, weight).add_(bias.unsqueeze(1))
+
+    @staticmethod
+    def backward(ctx: th.autograd.function.FunctionCtx, grad: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        grad_x = th.bmm(grad, weight.transpose(1, 2)) if ctx.needs_input_grad[0] else None
+        grad_weight = _transposed_bmm(x.transpose(1, 2), grad) if ctx.needs_input_grad[1] else None
+        grad_bias = grad.sum(1) if ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
+
+
+def affine(x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+    """``bias + x @ weight`` per member: ``x`` ``(G, N, in)``, ``weight`` ``(G, in, out)``, ``bias`` ``(G, out)`` ->
+    ``(G, N, out)``, with gradient.
+
+    The reference is ``th.baddbmm(bias.unsqueeze(1), x, weight)``. On the CPU a batched product with a narrow
+    output (a critic's Q, an actor's logits) runs 3x-4x faster as the transposed product, so those layers take
+    :class:`_NarrowAffine`; its numbers equal the reference's up to float rounding (docs/performance.md).
+    """
+    if x.device.type == "cpu" and weight.shape[-1] <= NARROW_OUTPUT_MAX and x.shape[1] >= NARROW_ROWS_MIN:
+        return _NarrowAffine.apply(x, weight, bias)
+    return th.baddbmm(bias.unsqueeze(1), x, weight)
+
+
 class StackedMLP(nn.Module):
     """``G`` MLPs with the same hidden layers. Member ``g`` maps ``in_dims[g]`` inputs to ``out_dims[g]`` outputs.
 
@@ -95,7 +136,7 @@ class StackedMLP(nn.Module):
         h = x.reshape(self.n_members, -1, x.shape[-1])
         last = len(self.weights) - 1
         for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            h = th.baddbmm(bias.unsqueeze(1), h, weight)
+            h = affine(h, weight, bias)
             if layer < last:
                 h = self.activation(h)
         return h.reshape(self.n_members, *lead, self.out_max)

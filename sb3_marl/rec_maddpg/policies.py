@@ -11,6 +11,7 @@ import torch as th
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
+from sb3_marl.common.stacked import affine
 from sb3_marl.maddpg.policies import MADDPGPolicy
 
 
@@ -159,7 +160,7 @@ class StackedRecurrent:
         self.w_hh = stack(lambda n: n.lstm.weight_hh_l0.T) * doubling
         self.b = (stack(lambda n: n.lstm.bias_ih_l0 + n.lstm.bias_hh_l0) * doubling).unsqueeze(1)
         self.head_w = stack(lambda n: cols(n.head.weight.T, n))  # (A, H, out)
-        self.head_b = stack(lambda n: cols(n.head.bias, n)).unsqueeze(1)
+        self.head_b = stack(lambda n: cols(n.head.bias, n))  # (A, out)
         self.h0 = stack(lambda n: n.h0)  # (A, H)
         self.c0 = stack(lambda n: n.c0)
 
@@ -193,7 +194,7 @@ class StackedRecurrent:
         # accumulated in place: baddbmm would first copy the (A, N, 4H) input projection into a new tensor
         gates = self._gates_input(x.reshape(a, -1, x.shape[-1])).baddbmm_(h.reshape(a, -1, h.shape[-1]), self.w_hh)
         h_new, c_new = _one_sigmoid_cell(gates, c.reshape(a, -1, c.shape[-1]))
-        out = th.baddbmm(self.head_b, h_new, self.head_w)
+        out = affine(h_new, self.head_w, self.head_b)
         return out.reshape(a, *lead, -1), h_new.reshape(a, *lead, -1), c_new.reshape(a, *lead, -1)
 
     def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> th.Tensor:
