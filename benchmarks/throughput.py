@@ -29,6 +29,11 @@
 10. ``threads``: 1 against 2 torch threads in one process (``th.set_num_threads`` switched between alternated
    repeats): ms per update round and per chunk of training (collection and rounds) of both algorithms, thesis
    settings as a long zoo run has them (agent models, the agent-model step compiled).
+11. ``narrow``: the stacked layers with a narrow output (``sb3_marl.common.stacked.affine``: the transposed
+   product) against ``th.baddbmm``: ms per layer (forward; forward and backward) for the shapes of the update
+   rounds, and ms per update round with the narrow path on and off (``NARROW_OUTPUT_MAX`` set to 0), alternated:
+   MADDPG with the peer benchmark's settings (``benchmarks/peers.py``), MADDPG and Rec-MADDPG with the thesis
+   settings on spread (agent models, eager).
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -85,6 +90,7 @@ SECTIONS = (
     "sampling",
     "floor",
     "threads",
+    "narrow",
 )
 
 
@@ -838,6 +844,102 @@ def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
     return {"device": args.device, "repeats": args.repeats, "chunk_env_steps": chunk, "note": note, "rows": rows}
 
 
+# -- 11. narrow output layers as transposed products ------------------------------------------------------------
+#: (members, rows, inputs, outputs) of the narrow layers: the critics' Q and the actors' logits of the peer
+#: benchmark (batch 1024, 2 agents) and of spread (3 agents), an agent-model batch, Rec-MADDPG's branched heads
+NARROW_SHAPES = (
+    (2, 1024, 64, 1),
+    (2, 1024, 64, 5),
+    (3, 1024, 64, 1),
+    (3, 1024, 64, 5),
+    (6, 64, 64, 5),
+    (3, 6400, 64, 1),
+)
+
+
+def bench_narrow(args: argparse.Namespace) -> dict[str, Any]:
+    """The narrow layers' transposed products against ``th.baddbmm``, per layer and per update round."""
+    import torch as th
+    from peers import make_ours
+
+    from sb3_marl import MADDPG, RecMADDPG
+    from sb3_marl.common import stacked
+
+    th.set_num_threads(args.threads)
+    repeats = max(args.repeats, 3)
+    narrow_max = stacked.NARROW_OUTPUT_MAX
+    th.manual_seed(0)
+    layer_rows = []
+    print("| members, rows, in, out | forward: baddbmm (ms) | affine (ms) | fwd + bwd: baddbmm (ms) | affine (ms) |")
+    print("|---|---:|---:|---:|---:|")
+    for shape in NARROW_SHAPES:
+        g, n, k, m = shape
+        x = th.randn(g, n, k, requires_grad=True)
+        weight = th.randn(g, k, m, requires_grad=True)
+        bias = th.randn(g, m, requires_grad=True)
+        grad_out = th.randn(g, n, m)
+
+        def forward(fn, x=x, weight=weight, bias=bias) -> None:
+            with th.no_grad():
+                fn(x, weight, bias)
+
+        def both(fn, x=x, weight=weight, bias=bias, grad_out=grad_out) -> None:
+            th.autograd.grad(fn(x, weight, bias), [x, weight, bias], grad_out)
+
+        fns = {"baddbmm": lambda x, w, b: th.baddbmm(b.unsqueeze(1), x, w), "affine": stacked.affine}
+        parts = {
+            "forward": lambda fn: [forward(fn) for _ in range(20)],
+            "both": lambda fn: [both(fn) for _ in range(20)],
+        }
+        for fn in fns.values():  # warm-up
+            for part in parts.values():
+                part(fn)
+        med = alternated_medians(fns, parts, 5 * repeats, "cpu")
+        row = {"shape": list(shape), **{f"{p}_{f}_ms": med[(f, p)] / 20 for f in fns for p in parts}}
+        layer_rows.append(row)
+        print(
+            f"| {g}, {n}, {k}, {m} | {row['forward_baddbmm_ms']:.3f} | {row['forward_affine_ms']:.3f} "
+            f"| {row['both_baddbmm_ms']:.3f} | {row['both_affine_ms']:.3f} |",
+            flush=True,
+        )
+
+    models: dict[str, Any] = {}
+    peer = make_ours(0)
+    peer.learn(peer.learning_starts + 100)
+    models["MADDPG, peer settings (speaker_listener)"] = peer
+    for label, cls, policy in (("MADDPG", MADDPG, "MlpPolicy"), ("Rec-MADDPG", RecMADDPG, "MlpLstm")):
+        model = cls(policy, "spread", seed=0, use_agent_models=True, compile_agent_models=False, device="cpu")
+        model.learn(model.learning_starts)
+        models[f"{label}, thesis settings (spread)"] = model
+    round_rows = []
+    print()
+    print("| model | round, baddbmm (ms) | round, affine (ms) | speed-up |")
+    print("|---|---:|---:|---:|")
+    try:
+        for label, model in models.items():
+            variants = {"baddbmm": 0, "affine": narrow_max}
+
+            def one_round(width: int, model=model) -> None:
+                stacked.NARROW_OUTPUT_MAX = width
+                model.train(1, model.batch_size)
+
+            for width in variants.values():
+                one_round(width)
+            med = alternated_medians(variants, {"round": one_round}, repeats, "cpu")
+            row = {"model": label, **{f"round_{v}_ms": med[(v, "round")] for v in variants}}
+            round_rows.append(row)
+            print(
+                f"| {label} | {row['round_baddbmm_ms']:.1f} | {row['round_affine_ms']:.1f} "
+                f"| {row['round_baddbmm_ms'] / row['round_affine_ms']:.2f}x |",
+                flush=True,
+            )
+    finally:
+        stacked.NARROW_OUTPUT_MAX = narrow_max
+    for model in models.values():
+        model.env.close()
+    return {"threads": args.threads, "repeats": repeats, "layers": layer_rows, "rounds": round_rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=[*SECTIONS, "all", "_run"])
@@ -889,6 +991,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["sampling"] = bench_sampling
     sections["floor"] = bench_floor
     sections["threads"] = bench_threads
+    sections["narrow"] = bench_narrow
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")
