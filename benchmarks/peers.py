@@ -169,9 +169,13 @@ def make_row(
     update_rounds: int,
     returns: Sequence[float],
     learning_starts: int = LEARNING_STARTS,
+    update_s: float | None = None,
 ) -> dict[str, Any]:
     """One result: the run's settings, its training speed and its final greedy return, with this process's machine
-    and code commit."""
+    and code commit.
+
+    :param update_s: seconds of ``wall_s`` spent in the update rounds (drawing their batches included)
+    """
     return {
         "library": library,
         "version": version,
@@ -182,6 +186,7 @@ def make_row(
         "env_steps_per_s": round(env_steps / wall_s, 1) if wall_s > 0 else None,
         "learning_starts": int(learning_starts),
         "update_rounds": int(update_rounds),
+        "update_s": None if update_s is None else round(float(update_s), 3),
         "final_greedy_return": round(float(np.mean(returns)), 4),
         "greedy_return_std": round(float(np.std(returns)), 4),
         "eval_episodes": len(returns),
@@ -206,15 +211,16 @@ def merge_rows(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dic
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a markdown table."""
     lines = [
-        "| library | version | seed | env steps | n_envs | wall s | env steps/s | greedy return (episodes) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| library | version | seed | env steps | n_envs | wall s | of it updates s | env steps/s "
+        "| greedy return (episodes) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in rows:
-        rate = row["env_steps_per_s"]
+        rate, update_s = row["env_steps_per_s"], row.get("update_s")
         lines.append(
             f"| {row['library']} | {row['version']} | {row['seed']} | {row['env_steps']:,} | {row['n_envs']} "
-            f"| {row['wall_s']:.1f} | {'-' if rate is None else f'{rate:,.0f}'} "
-            f"| {row['final_greedy_return']:.2f} ({row['eval_episodes']}) |"
+            f"| {row['wall_s']:.1f} | {'-' if update_s is None else f'{update_s:.1f}'} "
+            f"| {'-' if rate is None else f'{rate:,.0f}'} | {row['final_greedy_return']:.2f} ({row['eval_episodes']}) |"
         )
     return "\n".join(lines)
 
@@ -298,15 +304,33 @@ def run_ours(
     th.set_num_threads(TORCH_THREADS)
     seed_everything(seed)
     model = make_ours(seed, n_envs, learning_starts)
+    train, update_s = model.train, [0.0]
+
+    def timed_train(*args: Any, **kwargs: Any) -> None:  # the update rounds, batches included
+        started = time.perf_counter()
+        train(*args, **kwargs)
+        update_s[0] += time.perf_counter() - started
+
+    model.train = timed_train
     start = time.perf_counter()
     model.learn(steps)
     wall_s = time.perf_counter() - start
+    del model.train
     env_steps = int(model.num_timesteps)
     rounds = int(model._n_updates)  # one per round (gradient_steps=1)
     returns = greedy_returns(ours_act(model), eval_episodes, seed)
     model.env.close()
     return make_row(
-        "sb3_marl", metadata.version("sb3_marl"), seed, env_steps, n_envs, wall_s, rounds, returns, learning_starts
+        "sb3_marl",
+        metadata.version("sb3_marl"),
+        seed,
+        env_steps,
+        n_envs,
+        wall_s,
+        rounds,
+        returns,
+        learning_starts,
+        update_s[0],
     )
 
 
@@ -370,6 +394,7 @@ def run_agilerl(
     agent.set_training_mode(True)
     obs, info = env.reset(seed=seed)
     env_steps = rounds = 0
+    update_s = 0.0
     start = time.perf_counter()
     while env_steps < steps:
         action, raw_action = agent.get_action(obs=obs, infos=info)
@@ -381,9 +406,11 @@ def run_agilerl(
         memory.add(transition)
         due = updates_due(env_steps, env_steps + n_envs, TRAIN_FREQ, learning_starts)
         env_steps += n_envs
+        started = time.perf_counter()
         for _ in range(due if len(memory) >= agent.batch_size else 0):
             agent.learn(sampler.sample(agent.batch_size))
             rounds += 1
+        update_s += time.perf_counter() - started
         obs = next_obs
         done = np.all([np.logical_or(termination[name], truncation[name]) for name in agent_ids], axis=0).reshape(-1)
         agent.reset_action_noise([int(i) for i in np.flatnonzero(done)])
@@ -393,7 +420,16 @@ def run_agilerl(
     agent.set_training_mode(False)
     returns = greedy_returns(agilerl_act(agent), eval_episodes, seed)
     return make_row(
-        "agilerl", metadata.version("agilerl"), seed, env_steps, n_envs, wall_s, rounds, returns, learning_starts
+        "agilerl",
+        metadata.version("agilerl"),
+        seed,
+        env_steps,
+        n_envs,
+        wall_s,
+        rounds,
+        returns,
+        learning_starts,
+        update_s,
     )
 
 

@@ -78,8 +78,8 @@ def test_update_rounds_follow_our_schedule(model):
         assert peers.updates_due(before, after, 100, 25_600) == model._updates_due(before, after)
 
 
-def row(library: str, seed: int, steps: int, wall_s: float = 2.0) -> dict:
-    return peers.make_row(library, "1.0", seed, steps, 4, wall_s, 3, [-20.0, -30.0])
+def row(library: str, seed: int, steps: int, wall_s: float = 2.0, update_s: float | None = 1.5) -> dict:
+    return peers.make_row(library, "1.0", seed, steps, 4, wall_s, 3, [-20.0, -30.0], update_s=update_s)
 
 
 def test_rows_and_the_markdown_table():
@@ -87,10 +87,11 @@ def test_rows_and_the_markdown_table():
     assert ours["env_steps_per_s"] == 1500.0 and ours["final_greedy_return"] == -25.0 and ours["eval_episodes"] == 2
     assert ours["greedy_return_std"] == 5.0 and ours["torch_threads"] >= 1
     assert {"machine", "commit", "n_envs", "wall_s", "version", "learning_starts"} <= set(ours)
-    table = peers.markdown_table([ours, row("agilerl", 0, 3000, wall_s=6.0)]).splitlines()
+    assert ours["update_s"] == 1.5
+    table = peers.markdown_table([ours, row("agilerl", 0, 3000, wall_s=6.0, update_s=None)]).splitlines()
     assert len(table) == 4 and table[0].startswith("| library | version | seed | env steps | n_envs |")
-    assert table[2] == "| sb3_marl | 1.0 | 0 | 3,000 | 4 | 2.0 | 1,500 | -25.00 (2) |"
-    assert table[3].startswith("| agilerl | 1.0 | 0 | 3,000 | 4 | 6.0 | 500 |")
+    assert table[2] == "| sb3_marl | 1.0 | 0 | 3,000 | 4 | 2.0 | 1.5 | 1,500 | -25.00 (2) |"
+    assert table[3].startswith("| agilerl | 1.0 | 0 | 3,000 | 4 | 6.0 | - | 500 |")  # rows of before update_s
 
 
 def test_merge_replaces_only_rows_of_the_same_run():
@@ -124,6 +125,7 @@ def test_ours_subcommand_writes_its_row(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["library"] == "sb3_marl" and result["env_steps"] == 96 and result["n_envs"] == 2
     assert result["update_rounds"] == 0  # no multiple of 100 reached
+    assert result["update_s"] == 0.0 or 0 < result["update_s"] < result["wall_s"]
     assert result["eval_episodes"] == 2 and result["torch_threads"] == 1 and result["learning_starts"] == 64
     assert "| sb3_marl |" in capsys.readouterr().out
 
