@@ -51,7 +51,8 @@ def _log_softmax(z: th.Tensor) -> th.Tensor:
 
 
 #: output widths up to this many columns take :func:`affine`'s transposed product on the CPU, from this many rows
-NARROW_OUTPUT_MAX = 8
+#: (torch's CPU ``bmm`` is slow for 1-11 output columns, fast again from 12: benchmarks.md)
+NARROW_OUTPUT_MAX = 11
 NARROW_ROWS_MIN = 64
 
 
