@@ -846,13 +846,15 @@ def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
 
 # -- 11. narrow output layers as transposed products ------------------------------------------------------------
 #: (members, rows, inputs, outputs) of the narrow layers: the critics' Q and the actors' logits of the peer
-#: benchmark (batch 1024, 2 agents) and of spread (3 agents), an agent-model batch, Rec-MADDPG's branched heads
+#: benchmark (batch 1024, 2 agents) and of spread (3 agents), spread's agent models on a batch (the target actions)
+#: and on an agent-model batch, Rec-MADDPG's branched heads
 NARROW_SHAPES = (
     (2, 1024, 64, 1),
     (2, 1024, 64, 5),
     (3, 1024, 64, 1),
-    (3, 1024, 64, 5),
-    (6, 64, 64, 5),
+    (3, 1024, 64, 10),
+    (6, 1024, 64, 10),
+    (6, 64, 64, 10),
     (3, 6400, 64, 1),
 )
 
