@@ -84,8 +84,8 @@ def affine(x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
     ``(G, N, out)``, with gradient.
 
     The reference is ``th.baddbmm(bias.unsqueeze(1), x, weight)``. On the CPU a batched product with a narrow
-    output (a critic's Q, an actor's logits) runs 3x-4x faster as the transposed product, so those layers take
-    :class:`_NarrowAffine`; its numbers equal the reference's up to float rounding (docs/performance.md).
+    output (a critic's Q, an actor's logits) runs about twice as fast as the transposed product, so those layers
+    take :class:`_NarrowAffine`; its numbers equal the reference's up to float rounding (docs/performance.md).
     """
     if x.device.type == "cpu" and weight.shape[-1] <= NARROW_OUTPUT_MAX and x.shape[1] >= NARROW_ROWS_MIN:
         return _NarrowAffine.apply(x, weight, bias)
