@@ -49,7 +49,8 @@ KEPT_FILES = ("run.yml", "command.txt", "*/config.yml", "*/args.yml")
 LEARNING_RUNS = [("learning_{algo}_reference_act5_s{seed}.json", "reference", "act", 5.0)]
 
 #: the thesis's findings per cell (Section 4, Figures 4.1-4.6, Tables B.1-B.5): which algorithm has the higher
-#: final success ("rec_maddpg", "maddpg" or "none" for no difference), its words, and its p-values (10 runs)
+#: final success ("rec_maddpg", "maddpg", "none" for no difference, or "any" where the thesis compares none), its
+#: words, and its p-values (10 runs)
 THESIS = {
     ("speaker_listener", "obs", 0.6): (
         "rec_maddpg",
@@ -62,7 +63,7 @@ THESIS = {
         "success p = 0.000 (Tables B.1, B.5); return p = 0.014 (Table B.3)",
     ),
     ("spread", "none", 0.0): (
-        "none",
+        "any",
         "neither reaches 100% consistently (Section 4.3.2); no comparison given",
         "-",
     ),
@@ -91,6 +92,14 @@ THESIS = {
         "Rec-MADDPG ~70%, MADDPG 0% (Figures 4.2, B.2)",
         "success p = 0.007 (Table B.2); return p = 0.000 (Table B.4)",
     ),
+}
+
+#: the thesis's levels of final success where it states them for both algorithms alike: each algorithm's mean
+#: final success must lie in the range for the cell to agree (the direction alone decides the other cells)
+THESIS_LEVELS = {
+    ("spread", "none", 0.0): (0.0, 0.95),  # "never consistently reached a success rate of 100%" (§4.3.2)
+    ("speaker_listener", "act", 11.0): (0.9, 1.0),  # "both ... solve the speaker-listener task perfectly" (§4.3.3)
+    ("reference", "obs", 0.6): (0.0, 0.1),  # "success rates not much higher than 0%" (§4.3.3)
 }
 
 
@@ -286,14 +295,31 @@ def write_results_table() -> list[dict[str, str]]:
     return rows
 
 
-def verdict(thesis_side: str, row_rec: dict | None, row_maddpg: dict | None) -> str:
-    """Ours against the thesis's direction: agrees / differs / not yet run (3 seeds a side needed)."""
+def verdict(
+    thesis_side: str,
+    row_rec: dict | None,
+    row_maddpg: dict | None,
+    levels: tuple[float, float] | None = None,
+) -> str:
+    """Ours against the thesis: agrees / differs / not yet run (3 seeds a side needed). The direction (which
+    algorithm ends higher) must be the thesis's, unless it compares none (``"any"``), and with ``levels`` both
+    algorithms' mean final success must lie in that range."""
     if row_rec is None or row_maddpg is None or min(row_rec["n_seeds"], row_maddpg["n_seeds"]) < 3:
         return "not yet run"
     diff = row_rec["final_success"] - row_maddpg["final_success"]
     p = row_rec.get("p_final_success_vs_maddpg", float("nan"))
     significant = not np.isnan(p) and p < 0.05
     ours = "none" if (abs(diff) < 0.1 and not significant) else ("rec_maddpg" if diff > 0 else "maddpg")
+    outside = [
+        name
+        for name, row in (("MADDPG", row_maddpg), ("Rec-MADDPG", row_rec))
+        if levels is not None and not levels[0] <= row["final_success"] <= levels[1]
+    ]
+    if outside:
+        return f"differs ({' and '.join(outside)} outside the thesis's {levels[0]:g}-{levels[1]:g})"
+    if thesis_side == "any":
+        higher = {"none": "neither higher", "rec_maddpg": "Rec-MADDPG higher", "maddpg": "MADDPG higher"}[ours]
+        return f"agrees (levels; the thesis compares the two only under noise; here {higher})"
     if ours == thesis_side:
         return "agrees" + ("" if significant or ours == "none" else " (direction; not significant with 3 seeds)")
     return "differs"
@@ -331,9 +357,8 @@ def cmd_report(args: argparse.Namespace) -> int:
             else (f"{rec['p_final_success_vs_maddpg']:.3g}")
         )
         noise = "none" if kind == "none" else f"{'sigma' if kind == 'obs' else 'tau'} = {level:g}"
-        lines.append(
-            f"| {task} | {noise} | {words} | {pvalues} | {fmt(mad)} | {fmt(rec)} | {p} | {verdict(side, rec, mad)} |"
-        )
+        agreement = verdict(side, rec, mad, THESIS_LEVELS.get((task, kind, level)))
+        lines.append(f"| {task} | {noise} | {words} | {pvalues} | {fmt(mad)} | {fmt(rec)} | {p} | {agreement} |")
     with open(os.path.join(THESIS_DIR, "comparison.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print(

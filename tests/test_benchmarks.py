@@ -185,6 +185,19 @@ def test_campaign_verdicts():
     assert campaign.verdict("none", row(0.5, p=0.6), row(0.45)) == "agrees"
     assert campaign.verdict("rec_maddpg", row(0.9, n=2), row(0.3)) == "not yet run"
     assert campaign.verdict("rec_maddpg", None, row(0.3)) == "not yet run"
+    # levels: both algorithms inside the thesis's range, or the cell differs whatever the direction
+    assert campaign.verdict("none", row(0.97), row(1.0), levels=(0.9, 1.0)) == "agrees"
+    assert campaign.verdict("none", row(0.5, p=0.6), row(0.45), levels=(0.9, 1.0)) == (
+        "differs (MADDPG and Rec-MADDPG outside the thesis's 0.9-1)"
+    )
+    assert campaign.verdict("none", row(0.04), row(0.3), levels=(0.0, 0.1)).startswith("differs (MADDPG outside")
+    # no comparison in the thesis: the levels decide, the direction is reported
+    spread = campaign.THESIS_LEVELS[("spread", "none", 0.0)]
+    assert campaign.THESIS[("spread", "none", 0.0)][0] == "any"
+    assert campaign.verdict("any", row(0.24, p=0.3), row(0.45), levels=spread) == (
+        "agrees (levels; the thesis compares the two only under noise; here MADDPG higher)"
+    )
+    assert campaign.verdict("any", row(1.0), row(0.45), levels=spread).startswith("differs (Rec-MADDPG outside")
 
 
 def test_listener_ablation_shuffles_the_speakers_message_and_nothing_else():
