@@ -74,6 +74,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from machine_info import code_commit, machine
+from stable_baselines3.common.callbacks import BaseCallback
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -290,6 +291,32 @@ def make_ours(seed: int, n_envs: int = OURS_N_ENVS, learning_starts: int = LEARN
     )
 
 
+class UpdateTimer(BaseCallback):
+    """Seconds ``learn`` spends between two collections: the update rounds, their batches included."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds = 0.0
+        self._since: float | None = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:  # the rounds follow
+        self._since = time.perf_counter()
+
+    def _on_rollout_start(self) -> None:
+        self._add()
+
+    def _on_training_end(self) -> None:  # after the last rounds
+        self._add()
+
+    def _add(self) -> None:
+        if self._since is not None:
+            self.seconds += time.perf_counter() - self._since
+            self._since = None
+
+
 def run_ours(
     steps: int,
     seed: int,
@@ -304,18 +331,10 @@ def run_ours(
     th.set_num_threads(TORCH_THREADS)
     seed_everything(seed)
     model = make_ours(seed, n_envs, learning_starts)
-    train, update_s = model.train, [0.0]
-
-    def timed_train(*args: Any, **kwargs: Any) -> None:  # the update rounds, batches included
-        started = time.perf_counter()
-        train(*args, **kwargs)
-        update_s[0] += time.perf_counter() - started
-
-    model.train = timed_train
+    timer = UpdateTimer()
     start = time.perf_counter()
-    model.learn(steps)
+    model.learn(steps, callback=timer)
     wall_s = time.perf_counter() - start
-    del model.train
     env_steps = int(model.num_timesteps)
     rounds = int(model._n_updates)  # one per round (gradient_steps=1)
     returns = greedy_returns(ours_act(model), eval_episodes, seed)
@@ -330,7 +349,7 @@ def run_ours(
         rounds,
         returns,
         learning_starts,
-        update_s[0],
+        timer.seconds,
     )
 
 
