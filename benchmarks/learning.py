@@ -4,13 +4,14 @@
     python benchmarks/learning.py --algo rec_maddpg --task reference --other-act-tau 5
     python benchmarks/learning.py --algo rec_maddpg_lstm_actor --task spread --other-obs-sigma 0.6
 
-Each seed runs in its own process (``--workers``), checkpoints the model and its replay buffer every
-``--checkpoint-freq`` env steps (atomically), and appends its evaluations to
+Each seed runs in its own process (``--workers``), checkpoints every ``--checkpoint-freq`` env steps (the zoo's
+checkpoints: model, replay buffer, RNG and env states, in ``<result stem>_ckpt/``), and appends its evaluations to
 ``benchmarks/results/learning_<algo>_<task><noise><tag>_s<seed>.json`` (``<noise>``: ``_obs<sigma>`` and/or
 ``_act<tau>`` when the other agents are observed with noise, thesis §3.1; then ``_compat`` with
 ``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``). Rerunning the command resumes
-unfinished seeds from their last checkpoint and skips finished ones. Evaluation: ``--eval-episodes`` deterministic
-episodes run as one batch of envs every ``--eval-freq`` env steps.
+unfinished seeds from their last checkpoint, computing what an uninterrupted run computes, and skips finished
+ones; a finished seed keeps its final model, ``<result stem>_model.zip``. Evaluation: ``--eval-episodes``
+deterministic episodes run as one batch of envs every ``--eval-freq`` env steps.
 """
 
 from __future__ import annotations
@@ -75,12 +76,28 @@ def use_whole_vector_action_noise(model: Any) -> None:
     model.replay_buffer = model._make_replay_buffer()
 
 
-def run_seed(args: dict[str, Any]) -> dict[str, Any]:
+def run_seed(args: dict[str, Any]) -> dict[str, Any] | None:
+    """One seed's run, continued from its newest checkpoint when there is one.
+
+    The checkpoints are the zoo's (:mod:`sb3_marl.zoo.checkpoint`: model, replay buffer, RNG and env states) in
+    ``<result stem>_ckpt/``, taken after the evaluation at every ``checkpoint_freq`` env steps, so a resumed seed
+    computes what a straight run computes; the finished seed keeps its final model as ``<result stem>_model.zip``
+    and drops the checkpoints.
+
+    :param args: the job (``main``'s options), with optional ``overrides`` (constructor arguments that replace
+        the thesis settings, for tests) and ``stop_after`` (end after the checkpoint at this env step and return
+        None: an interruption, for tests)
+    :return: the result of the finished seed
+    """
+    import shutil
+
     import torch as th
 
     from sb3_marl import MADDPG
+    from sb3_marl.common.callbacks import atomic_model_save
     from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
+    from sb3_marl.zoo import checkpoint as ckpt
 
     th.set_num_threads(args["threads"])
     keep_freed_memory()
@@ -93,14 +110,18 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
     stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
-    result_path, ckpt_path, buffer_path = f"{stem}.json", f"{stem}_ckpt.zip", f"{stem}_buffer.pkl"
+    result_path, ckpt_dir = f"{stem}.json", f"{stem}_ckpt"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
     if os.path.exists(result_path):
         with open(result_path) as f:
             result = json.load(f)
         if result.get("finished"):
             return result
-    env = make_vec_env(task, n_envs=args["n_envs"], seed=seed, backend=args.get("backend", "auto"))
+    damaged: list[str] = []
+    found = ckpt.latest_checkpoint(ckpt_dir, damaged) if os.path.isdir(ckpt_dir) and result["evaluations"] else None
+    for message in damaged:
+        print(f"warning: {message}; resuming from the checkpoint before it", file=sys.stderr)
+    env = make_vec_env(task, n_envs=args["n_envs"], seed=None if found else seed, backend=args.get("backend", "auto"))
     kwargs = dict(
         seed=seed,
         use_agent_models=args["agent_models"],
@@ -111,17 +132,19 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     )
     if args["algo"] == "rec_maddpg_lstm_actor":  # Rec-MADDPG with recurrent actors (issue 22)
         kwargs["policy_kwargs"] = dict(recurrent_actor=True)
-    if os.path.exists(ckpt_path) and os.path.exists(buffer_path) and result["evaluations"]:
-        model = cls.load(ckpt_path, env=env, device="cpu")
-        model.load_replay_buffer(buffer_path)
-        done_steps = model.num_timesteps
-        # Evaluations after the checkpoint are recomputed.
-        result["evaluations"] = [e for e in result["evaluations"] if e["timesteps"] <= done_steps]
+    kwargs.update(args.get("overrides") or {})
+    if found:
+        model, _ = ckpt.load_checkpoint(cls, ckpt_dir, *found, env, "cpu")
+        # Evaluations after the checkpoint are recomputed, and their time is not counted.
+        result["evaluations"] = [e for e in result["evaluations"] if e["timesteps"] <= model.num_timesteps]
+        result["wall_time"] = result["evaluations"][-1]["wall_time"] if result["evaluations"] else 0.0
+        print(f"[{args['algo']} {task} seed {seed}] resuming from the checkpoint at {found[0]:,} env steps")
     else:
+        if result["evaluations"]:
+            print(f"[{args['algo']} {task} seed {seed}] no checkpoint in {ckpt_dir}: starting over", file=sys.stderr)
         model = cls("MlpPolicy" if args["algo"] == "maddpg" else "MlpLstm", env, **kwargs)
         if args.get("whole_vector_action_noise"):
             use_whole_vector_action_noise(model)
-        done_steps = 0
         result = {"evaluations": [], "wall_time": 0.0}
     result.update(
         algo=args["algo"],
@@ -138,11 +161,11 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
     total, eval_freq, ckpt_freq = args["timesteps"], args["eval_freq"], args["checkpoint_freq"]
     while model.num_timesteps < total:
         start = time.time()
+        # chunks end at the same env steps in a straight and in a resumed run
         target = min(total, (model.num_timesteps // eval_freq + 1) * eval_freq)
         model.learn(target - model.num_timesteps, reset_num_timesteps=False)
         result["wall_time"] += time.time() - start
         success, ret = evaluate(model, task, args["eval_episodes"], seed=10_000 + seed)
-        fps = (model.num_timesteps - done_steps) / max(result["wall_time"], 1e-9)
         result["evaluations"].append(
             {
                 "timesteps": int(model.num_timesteps),
@@ -156,18 +179,18 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any]:
             f"return {ret:8.2f}  {result['wall_time']:7.0f} s",
             flush=True,
         )
-        if model.num_timesteps % ckpt_freq < eval_freq or model.num_timesteps >= total:
-            model.save(f"{ckpt_path}.tmp.zip")
-            os.replace(f"{ckpt_path}.tmp.zip", ckpt_path)
-            model.save_replay_buffer(f"{buffer_path}.tmp.pkl")
-            os.replace(f"{buffer_path}.tmp.pkl", buffer_path)
-        result["env_steps_per_s"] = fps
+        result["env_steps_per_s"] = model.num_timesteps / max(result["wall_time"], 1e-9)
+        # the evaluations first: a resume drops those after its checkpoint, and none is missing
         atomic_write_json(result_path, result)
+        if model.num_timesteps % ckpt_freq < eval_freq and model.num_timesteps < total:
+            os.makedirs(ckpt_dir, exist_ok=True)
+            ckpt.save_checkpoint(model, ckpt_dir, {})
+            if args.get("stop_after") is not None and model.num_timesteps >= args["stop_after"]:
+                return None
+    atomic_model_save(model, f"{stem}_model.zip")
     result["finished"] = True
     atomic_write_json(result_path, result)
-    for path in (buffer_path,):
-        if os.path.exists(path):
-            os.remove(path)
+    shutil.rmtree(ckpt_dir, ignore_errors=True)
     return result
 
 
@@ -233,8 +256,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         for s in seeds
     ]
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        results = list(pool.map(run_seed, jobs))
+    from sb3_marl.zoo.checkpoint import DamagedCheckpoint
+
+    try:
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            results = list(pool.map(run_seed, jobs))
+    except DamagedCheckpoint as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     rows = []
     print(f"\nmachine: {machine_line()}")
     print(
