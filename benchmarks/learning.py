@@ -142,6 +142,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any] | None:
     else:
         if result["evaluations"]:
             print(f"[{args['algo']} {task} seed {seed}] no checkpoint in {ckpt_dir}: starting over", file=sys.stderr)
+        shutil.rmtree(ckpt_dir, ignore_errors=True)  # a stale folder's files must not mix with this run's
         model = cls("MlpPolicy" if args["algo"] == "maddpg" else "MlpLstm", env, **kwargs)
         if args.get("whole_vector_action_noise"):
             use_whole_vector_action_noise(model)
