@@ -109,7 +109,8 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any] | None:
         algo_cls[args["algo"]] = RecMADDPG
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
-    stem = os.path.join(RESULTS, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
+    results_dir = args.get("results_dir", RESULTS)
+    stem = os.path.join(results_dir, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
     result_path, ckpt_dir = f"{stem}.json", f"{stem}_ckpt"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
     if os.path.exists(result_path):
@@ -209,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--tag", default="", help="suffix of the result files (e.g. _nenvs16 for a variant)")
+    parser.add_argument("--results-dir", default=RESULTS, help="where the result files and checkpoints go")
     parser.add_argument("--other-obs-sigma", type=float, default=0.0, help="Gaussian std on the others' observations")
     parser.add_argument(
         "--other-act-tau", type=float, default=None, help="Gumbel-Softmax temperature on the others' actions"
@@ -235,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     if args.whole_vector_action_noise and (args.other_act_tau is None or args.thesis_code_compat):
         parser.error("--whole-vector-action-noise needs --other-act-tau and is already part of --thesis-code-compat")
-    os.makedirs(RESULTS, exist_ok=True)
+    os.makedirs(args.results_dir, exist_ok=True)
     jobs = [
         dict(
             algo=args.algo,
@@ -254,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
             other_act_tau=args.other_act_tau,
             thesis_code_compat=args.thesis_code_compat,
             whole_vector_action_noise=args.whole_vector_action_noise,
+            results_dir=args.results_dir,
         )
         for s in seeds
     ]
@@ -296,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
         print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
     atomic_write_json(
-        os.path.join(RESULTS, f"learning_{args.algo}_{args.task}{noise_tag(vars(args))}{args.tag}_summary.json"),
+        os.path.join(
+            args.results_dir, f"learning_{args.algo}_{args.task}{noise_tag(vars(args))}{args.tag}_summary.json"
+        ),
         {"machine": machine_line(), "args": vars(args), "runs": rows},
     )
     return 0

@@ -37,15 +37,13 @@ def job(algo: str, **extra) -> dict:
 
 
 @pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg_lstm_actor"])
-def test_resumed_seed_computes_the_straight_run(tmp_path, monkeypatch, algo):
-    monkeypatch.setattr(learning, "RESULTS", str(tmp_path / "straight"))
-    os.makedirs(learning.RESULTS)
-    straight = learning.run_seed(job(algo))
+def test_resumed_seed_computes_the_straight_run(tmp_path, algo):
+    straight = learning.run_seed(job(algo, results_dir=str(tmp_path)))
 
-    monkeypatch.setattr(learning, "RESULTS", str(tmp_path / "resumed"))
-    os.makedirs(learning.RESULTS)
-    assert learning.run_seed(job(algo, stop_after=2000)) is None
-    stem = os.path.join(learning.RESULTS, f"learning_{algo}_spread_act5_s3")
+    resumed_dir = str(tmp_path / "resumed")
+    os.makedirs(resumed_dir)
+    assert learning.run_seed(job(algo, stop_after=2000, results_dir=resumed_dir)) is None
+    stem = os.path.join(resumed_dir, f"learning_{algo}_spread_act5_s3")
     assert os.path.exists(os.path.join(f"{stem}_ckpt", "replay_buffer.pkl"))
     # an evaluation after the checkpoint that the interruption lost: recomputed, not kept
     with open(f"{stem}.json") as f:
@@ -53,7 +51,7 @@ def test_resumed_seed_computes_the_straight_run(tmp_path, monkeypatch, algo):
     partial["evaluations"].append(dict(partial["evaluations"][-1], timesteps=2500, success_rate=-1.0))
     with open(f"{stem}.json", "w") as f:
         json.dump(partial, f)
-    resumed = learning.run_seed(job(algo))
+    resumed = learning.run_seed(job(algo, results_dir=resumed_dir))
 
     def numbers(result: dict) -> list[tuple]:
         return [(e["timesteps"], e["success_rate"], e["mean_return"]) for e in result["evaluations"]]
@@ -62,16 +60,15 @@ def test_resumed_seed_computes_the_straight_run(tmp_path, monkeypatch, algo):
     # the updates between 2,000 and 3,000 (trained weights, exploration and noise draws) give the same returns
     assert numbers(resumed) == numbers(straight)
     assert resumed["finished"] and os.path.exists(f"{stem}_model.zip") and not os.path.exists(f"{stem}_ckpt")
-    assert learning.run_seed(job(algo)) == resumed  # a finished seed is skipped
+    assert learning.run_seed(job(algo, results_dir=resumed_dir)) == resumed  # a finished seed is skipped
 
 
-def test_damaged_checkpoint_is_reported(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(learning, "RESULTS", str(tmp_path))
-    assert learning.run_seed(job("maddpg", stop_after=1000)) is None
+def test_damaged_checkpoint_is_reported(tmp_path, capsys):
+    assert learning.run_seed(job("maddpg", stop_after=1000, results_dir=str(tmp_path))) is None
     buffer = tmp_path / "learning_maddpg_spread_act5_s3_ckpt" / "replay_buffer.pkl"
     buffer.write_bytes(buffer.read_bytes()[:100])
     argv = ["--algo", "maddpg", "--task", "spread", "--other-act-tau", "5", "--seeds", "3", "--timesteps", "3000"]
     argv += ["--n-envs", "4", "--eval-freq", "1000", "--eval-episodes", "5", "--checkpoint-freq", "1000"]
-    assert learning.main([*argv, "--workers", "1"]) == 2
+    assert learning.main([*argv, "--workers", "1", "--results-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "replay_buffer.pkl is damaged" in err and "no intact checkpoint" in err
