@@ -64,6 +64,12 @@ def noise_tag(args: dict[str, Any]) -> str:
     return tag
 
 
+def result_stem(args: dict[str, Any]) -> str:
+    """Path of a row's result files without the ``_s<seed>`` / ``_summary`` ending."""
+    name = f"learning_{args['algo']}_{args['task']}{noise_tag(args)}{args['tag']}"
+    return os.path.join(args.get("results_dir", RESULTS), name)
+
+
 def use_whole_vector_action_noise(model: Any) -> None:
     """Diagnosis only: the thesis code's action noise (each other agent's whole action vector resampled as one
     simplex) with every other choice of the thesis text (docs/deviations.md). Set on a fresh model, before it
@@ -109,8 +115,7 @@ def run_seed(args: dict[str, Any]) -> dict[str, Any] | None:
         algo_cls[args["algo"]] = RecMADDPG
     cls = algo_cls[args["algo"]]
     seed, task = args["seed"], args["task"]
-    results_dir = args.get("results_dir", RESULTS)
-    stem = os.path.join(results_dir, f"learning_{args['algo']}_{task}{noise_tag(args)}{args['tag']}_s{seed}")
+    stem = f"{result_stem(args)}_s{seed}"
     result_path, ckpt_dir = f"{stem}.json", f"{stem}_ckpt"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0}
     if os.path.exists(result_path):
@@ -299,10 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         print(f"{t:>9d}  " + "  ".join(f"{v:5.2f}" for v in vals))
     atomic_write_json(
-        os.path.join(
-            args.results_dir, f"learning_{args.algo}_{args.task}{noise_tag(vars(args))}{args.tag}_summary.json"
-        ),
-        {"machine": machine_line(), "args": vars(args), "runs": rows},
+        f"{result_stem(vars(args))}_summary.json", {"machine": machine_line(), "args": vars(args), "runs": rows}
     )
     return 0
 
