@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import math
 import pathlib
+import warnings
 from collections import deque
 from typing import Any, ClassVar, TypeVar
 
@@ -27,6 +28,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_marl.envs.adapter import MultiAgentEnv, get_agent_spec, get_max_episode_steps
 from sb3_marl.envs.agents import AgentSpec
+from sb3_marl.envs.registry import THESIS_TASKS
 from sb3_marl.envs.vec_env import make_vec_env
 
 SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
@@ -43,6 +45,14 @@ def positive_float(name: str, value: Any, allow_zero: bool = False) -> float:
     if not ok:
         raise ValueError(f"{name} must be a number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
     return float(value)
+
+
+def _env_attr(env: VecEnv, name: str) -> Any:
+    """The first copy's attribute ``name`` of a VecEnv, None where it has none."""
+    try:
+        return env.get_attr(name, indices=[0])[0]
+    except AttributeError:
+        return None
 
 
 class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
@@ -97,7 +107,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
                 )
             policy = self.policy_aliases[policy]
         if env is not None:
-            env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed)
+            env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed, thesis_code=self._thesis_code_tasks())
             self.agent_spec: AgentSpec = get_agent_spec(env)
             #: the time axis of the episodic replay storage
             self.max_episode_steps = int(get_max_episode_steps(env) or self.default_max_episode_steps)
@@ -134,18 +144,34 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         monitor_wrapper: bool = True,
         n_envs: int | None = None,
         seed: int | None = None,
+        thesis_code: bool = False,
     ) -> VecEnv:
         """A task name, a ParallelEnv, a :class:`MultiAgentEnv` or a VecEnv of them -> our VecEnv.
 
         A task name gets the VecEnv the zoo builds: ``n_envs`` copies (default :attr:`default_n_envs`, the zoo's),
         the batched simulator where it implements the task (``make_vec_env(backend="auto")``), seeded with
-        ``seed``. A ParallelEnv instance cannot be copied: it is one env copy on the mpe2 path (the batched
-        simulator builds the thesis tasks from their names).
+        ``seed``; with ``thesis_code`` a thesis task is built as the thesis code's version of it. A ParallelEnv
+        instance cannot be copied: it is one env copy on the mpe2 path (the batched simulator builds the thesis
+        tasks from their names). An env given as an object is used as it is; ``thesis_code`` on one whose thesis
+        task follows the text warns.
         """
         if n_envs is not None and (isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1):
             raise ValueError(f"n_envs must be a positive integer or None (the default copies), got {n_envs!r}")
         if isinstance(env, str):
-            return make_vec_env(env, n_envs=int(n_envs or cls.default_n_envs), seed=seed)
+            task_kwargs = {"thesis_code": True} if thesis_code and env in THESIS_TASKS else {}
+            return make_vec_env(env, n_envs=int(n_envs or cls.default_n_envs), seed=seed, **task_kwargs)
+        vec_env = cls._wrap_env_object(env, n_envs, seed)
+        if thesis_code and _env_attr(vec_env, "thesis_code") is False:
+            warnings.warn(
+                f"{cls.__name__} with thesis_code_compat=True on a thesis task built as the thesis text has it: "
+                "pass the task name (the thesis code's version of the task is then built), or build the env with "
+                "thesis_code=True (docs/deviations.md, Tasks)",
+                stacklevel=3,
+            )
+        return vec_env
+
+    @classmethod
+    def _wrap_env_object(cls, env: Any, n_envs: int | None, seed: int | None) -> VecEnv:
         if isinstance(env, ParallelEnv):
             if n_envs not in (None, 1):
                 raise ValueError(
@@ -167,9 +193,15 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             f"unsupported env {env!r}: give a task name, a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv of them"
         )
 
+    def _thesis_code_tasks(self) -> bool:
+        """Whether a task name given as env becomes the thesis code's version of a thesis task (MADDPG: under
+        ``thesis_code_compat``)."""
+        return False
+
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         # a task name: as many copies as the model collects with now
-        env = self._wrap_env(env, self.verbose, n_envs=self.n_envs if isinstance(env, str) else None)
+        n_envs = self.n_envs if isinstance(env, str) else None
+        env = self._wrap_env(env, self.verbose, n_envs=n_envs, thesis_code=self._thesis_code_tasks())
         spec = get_agent_spec(env)
         if spec != self.agent_spec:
             raise ValueError(
@@ -185,7 +217,9 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             data, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
             if hasattr(path, "seek"):
                 path.seek(0)
-            env = cls._wrap_env(env, n_envs=int((data or {}).get("n_envs") or cls.default_n_envs))
+            data = data or {}
+            n_envs = int(data.get("n_envs") or cls.default_n_envs)
+            env = cls._wrap_env(env, n_envs=n_envs, thesis_code=bool(data.get("thesis_code_compat", False)))
         return super().load(path, env=env, **kwargs)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:

@@ -70,6 +70,8 @@ class MultiAgentEnv(gym.Env):
         self.metadata = dict(getattr(env, "metadata", {}))
         #: the episode length limit where the env has one (mpe2's ``max_cycles``), else None
         self.max_episode_steps: int | None = getattr(getattr(env, "unwrapped", env), "max_cycles", None)
+        #: a thesis task as the thesis code's env fork has it (True) or as the text has it (False); None: no thesis task
+        self.thesis_code: bool | None = getattr(getattr(env, "unwrapped", env), "thesis_code", None)
         self._episode_returns = np.zeros(spec.n_agents)
         self._last_obs: OrderedDict[str, np.ndarray] | None = None
 

@@ -65,6 +65,9 @@ class BatchedScenario:
     has_success = False
     #: a terminal state on the last cycle is a truncation (mpe2 <= 1.1), not a termination (mpe2 1.2's ``_v4``)
     time_limit_first = True
+    #: the thesis code's env fork: velocity integrated before position, the original MPE's movement sign (and in
+    #: spread its per-agent rewards); ``thesis_code=True`` of the thesis tasks
+    thesis_code = False
 
     @property
     def n_agents(self) -> int:
@@ -139,6 +142,9 @@ class SpeakerListenerTask(SpeakerListener):
     has_success = True
     goal_radius = 0.1
 
+    def __init__(self, thesis_code: bool = False) -> None:
+        self.thesis_code = thesis_code
+
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         reward = -self._goal_distance(sim)
         return np.repeat(reward[:, None], 2, axis=1)
@@ -194,8 +200,9 @@ class ReferenceTask(Reference):
     has_success = True
     goal_radius = 0.1
 
-    def __init__(self) -> None:
+    def __init__(self, thesis_code: bool = False) -> None:
         super().__init__()
+        self.thesis_code = thesis_code
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
         d = self._goal_distances(sim)
@@ -285,8 +292,9 @@ class SpreadTask(Spread):
     terminate_on_success = True
     has_success = True
 
-    def __init__(self) -> None:
+    def __init__(self, thesis_code: bool = False) -> None:
         super().__init__(N=3)
+        self.thesis_code = thesis_code
         self.silent = (False,) * 3
         self.dim_c = 5
         self.colours = np.full((3, 3), 0.25)
@@ -301,7 +309,10 @@ class SpreadTask(Spread):
         return [obs[:, i] for i in range(n)]
 
     def rewards(self, sim: BatchedParticleVecEnv) -> np.ndarray:
-        pairs = self._collisions(sim).sum(axis=(1, 2)) // 2  # each overlapping pair counted once
+        collisions = self._collisions(sim)
+        if self.thesis_code:  # the fork: each agent its own, -1 for every agent overlapping it, itself included
+            return self._global_reward(sim)[:, None] - (collisions.sum(axis=2) + 1)
+        pairs = collisions.sum(axis=(1, 2)) // 2  # each overlapping pair counted once
         reward = self._global_reward(sim) - pairs
         return np.repeat(reward[:, None], self.n, axis=1)
 
@@ -311,9 +322,9 @@ class SpreadTask(Spread):
 
 #: task -> (scenario class, the task kwargs it implements; the others need backend="mpe2")
 BATCHED_SCENARIOS: dict[str, tuple[type[BatchedScenario], tuple[str, ...]]] = {
-    "speaker_listener": (SpeakerListenerTask, ()),
-    "reference": (ReferenceTask, ()),
-    "spread": (SpreadTask, ()),
+    "speaker_listener": (SpeakerListenerTask, ("thesis_code",)),
+    "reference": (ReferenceTask, ("thesis_code",)),
+    "spread": (SpreadTask, ("thesis_code",)),
     "simple_speaker_listener_v4": (SpeakerListener, ()),
     "simple_reference_v3": (Reference, ("local_ratio",)),
     SPREAD_ORIGINAL: (Spread, ("N", "local_ratio", "terminate_on_success")),
@@ -376,6 +387,8 @@ class BatchedParticleVecEnv(VecEnv):
         self.scenario: BatchedScenario = cls(**{k: v for k, v in env_kwargs.items() if k in options})
         self.task = task
         self.env_kwargs = dict(env_kwargs)
+        #: as :attr:`MultiAgentEnv.thesis_code`: the thesis code's version of a thesis task, None for the others
+        self.thesis_code: bool | None = reference.thesis_code
         self.agent_spec: AgentSpec = reference.agent_spec
         self.max_episode_steps: int = int(reference.max_episode_steps)
         self.render_mode = None
@@ -430,17 +443,19 @@ class BatchedParticleVecEnv(VecEnv):
     def _apply_actions(self, actions: np.ndarray) -> np.ndarray:
         """Decode the soft actions like ``SimpleEnv._set_action``; set the utterances; return the agents' forces.
 
-        The movement difference is taken in float32 (the action's dtype), then scaled in float64, as in mpe2.
+        The movement difference is taken in float32 (the action's dtype), then scaled in float64, as in mpe2; the
+        thesis code's fork has the opposite sign, ``u = (a[1] - a[2], a[3] - a[4])``.
         """
         sc = self.scenario
         actions = np.clip(actions.astype(np.float32, copy=False), self.action_space.low, self.action_space.high)
         force = np.zeros((self.num_envs, self.n_agents, 2))
+        sensitivity = -SENSITIVITY if sc.thesis_code else SENSITIVITY
         if self._uniform_agents:  # every agent has the same layout: one reshape, no loop
             a = actions.reshape(self.num_envs, self.n_agents, -1)
             if sc.movable[0]:
                 force[..., 0] = a[..., 2] - a[..., 1]
                 force[..., 1] = a[..., 4] - a[..., 3]
-                force *= SENSITIVITY
+                force *= sensitivity
                 a = a[..., MOVE_DIM:]
             # World.update_agent_state: the utterance is the action itself (no comm noise), zeros when silent.
             if not sc.silent[0]:
@@ -451,7 +466,7 @@ class BatchedParticleVecEnv(VecEnv):
             if sc.movable[i]:
                 force[:, i, 0] = a[:, 2] - a[:, 1]
                 force[:, i, 1] = a[:, 4] - a[:, 3]
-                force[:, i] *= SENSITIVITY
+                force[:, i] *= sensitivity
                 a = a[:, MOVE_DIM:]
             if not sc.silent[i]:
                 self.comm[:, i] = a
@@ -476,8 +491,12 @@ class BatchedParticleVecEnv(VecEnv):
             force = force.copy()
             force[:, self._collider_agents] += contact[:, self._collider_movable]
         m = self._moving  # only agents move in these scenarios; their mass is 1
-        self.pos[:, m] += self.vel[:, m] * DT
-        self.vel[:, m] = self.vel[:, m] * (1 - DAMPING) + force[:, m] * DT
+        if self.scenario.thesis_code:  # the fork: the velocity first, then the position moves with the new one
+            self.vel[:, m] = self.vel[:, m] * (1 - DAMPING) + force[:, m] * DT
+            self.pos[:, m] += self.vel[:, m] * DT
+        else:  # mpe2: the position moves with the previous velocity, then the velocity is updated
+            self.pos[:, m] += self.vel[:, m] * DT
+            self.vel[:, m] = self.vel[:, m] * (1 - DAMPING) + force[:, m] * DT
         self._cache.clear()
 
     def _entity_movable(self, e: int) -> bool:

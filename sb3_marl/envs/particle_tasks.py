@@ -2,6 +2,10 @@
 
 The thesis modified the particle environments to be goal based: a shared shaped reward, a bonus of +10
 on the step that reaches the goal, and termination on success (or truncation after ``max_cycles``).
+
+``thesis_code=True`` gives the tasks as the thesis's numbers ran them, on its code's env fork
+(``nicoring/multiagent-particle-envs``): per-agent rewards, spread's collision term that counts the agent itself,
+velocity integrated before position, and the original MPE's movement sign. docs/deviations.md lists every row.
 """
 
 from __future__ import annotations
@@ -25,6 +29,32 @@ def _dist(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.square(a - b))))
 
 
+#: the movement entries of a soft action reordered so that mpe2's decoding ``u = (a[2] - a[1], a[4] - a[3])``
+#: gives the fork's (the original MPE's) ``u = (a[1] - a[2], a[3] - a[4])``
+FORK_MOVE_ORDER = np.array([0, 2, 1, 4, 3])
+
+
+def fork_world_step(world: World) -> None:
+    """``World.step`` of the thesis code's env fork: velocity is damped and accelerated first, then the position
+    moves with the new velocity (mpe2 moves the position with the previous velocity first, then updates it)."""
+    p_force: list[Any] = [None] * len(world.entities)
+    p_force = world.apply_action_force(p_force)
+    p_force = world.apply_environment_force(p_force)
+    for i, entity in enumerate(world.entities):
+        if not entity.movable:
+            continue
+        entity.state.p_vel = entity.state.p_vel * (1 - world.damping)
+        if p_force[i] is not None:
+            entity.state.p_vel += (p_force[i] / entity.mass) * world.dt
+        if entity.max_speed is not None:
+            speed = np.sqrt(np.square(entity.state.p_vel[0]) + np.square(entity.state.p_vel[1]))
+            if speed > entity.max_speed:
+                entity.state.p_vel = entity.state.p_vel / speed * entity.max_speed
+        entity.state.p_pos += entity.state.p_vel * world.dt
+    for agent in world.agents:
+        world.update_agent_state(agent)
+
+
 class SpeakerListenerTask(SpeakerListenerScenario):
     """Cooperative communication: a static speaker sees the goal colour, the listener must reach the goal.
 
@@ -39,6 +69,10 @@ class SpeakerListenerTask(SpeakerListenerScenario):
 
     def shared_reward(self, world: World) -> float:
         return -self._goal_distance(world)
+
+    def agent_rewards(self, world: World, thesis_code: bool = False) -> list[float]:
+        """Each agent's reward, bonus excluded: the shared one (the fork's per-agent rewards are equal here)."""
+        return [self.shared_reward(world)] * len(world.agents)
 
     def is_success(self, world: World) -> bool:
         return self._goal_distance(world) < self.goal_radius
@@ -58,6 +92,10 @@ class ReferenceTask(ReferenceScenario):
 
     def shared_reward(self, world: World) -> float:
         return -float(sum(self._goal_distances(world)))
+
+    def agent_rewards(self, world: World, thesis_code: bool = False) -> list[float]:
+        """Each agent's reward, bonus excluded: the shared one (the fork's per-agent rewards are equal here)."""
+        return [self.shared_reward(world)] * len(world.agents)
 
     def is_success(self, world: World) -> bool:
         return all(d < self.goal_radius for d in self._goal_distances(world))
@@ -99,6 +137,17 @@ class SpreadTask(SpreadScenario):
     def shared_reward(self, world: World) -> float:
         return -float(sum(self._min_distances(world))) - float(self.colliding_pairs(world))
 
+    def fork_reward(self, agent: Agent, world: World) -> float:
+        """The fork's reward of one agent, bonus excluded: minus the covering distances, and -1 for every agent
+        that overlaps this one, the agent itself included (its distance to itself, 0, is below 0.3)."""
+        return -float(sum(self._min_distances(world))) - float(sum(self.is_collision(a, agent) for a in world.agents))
+
+    def agent_rewards(self, world: World, thesis_code: bool = False) -> list[float]:
+        """Each agent's reward, bonus excluded: the text's shared one, or under ``thesis_code`` the fork's own."""
+        if thesis_code:
+            return [self.fork_reward(agent, world) for agent in world.agents]
+        return [self.shared_reward(world)] * len(world.agents)
+
     def is_success(self, world: World) -> bool:
         agent_size = world.agents[0].size
         return all(d < agent_size + lm.size for d, lm in zip(self._min_distances(world), world.landmarks))
@@ -129,6 +178,8 @@ class ParticleTaskEnv(ParallelEnv):
     :param max_cycles: steps per episode
     :param render_mode: ``None``, ``"rgb_array"`` or ``"human"``
     :param dynamic_rescaling: mpe2's rendering option
+    :param thesis_code: the task as the thesis code's env fork has it (per-agent rewards, spread's self-collision
+        term, the fork's integration order and movement sign; docs/deviations.md) instead of the thesis text's
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "is_parallelizable": True, "render_fps": 10}
@@ -139,7 +190,10 @@ class ParticleTaskEnv(ParallelEnv):
         max_cycles: int = 25,
         render_mode: str | None = None,
         dynamic_rescaling: bool = True,
+        thesis_code: bool = False,
     ) -> None:
+        if not isinstance(thesis_code, (bool, np.bool_)):
+            raise ValueError(f"thesis_code must be True or False, got {thesis_code!r}")
         scenario = THESIS_SCENARIOS[task]()
         world = scenario.make_world()
         self.scenario = scenario
@@ -154,6 +208,7 @@ class ParticleTaskEnv(ParallelEnv):
         self.world = world
         self.task = task
         self.max_cycles = max_cycles
+        self.thesis_code = bool(thesis_code)
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, name=task)
         self.possible_agents = list(self.raw_env.possible_agents)
@@ -188,21 +243,26 @@ class ParticleTaskEnv(ParallelEnv):
             action = np.clip(np.asarray(actions[agent.name], dtype=np.float32), space.low, space.high)
             scenario_action = []
             if agent.movable:
-                scenario_action.append(action[: self._movable_dim])
+                move = action[: self._movable_dim]
+                scenario_action.append(move[FORK_MOVE_ORDER] if self.thesis_code else move)
                 action = action[self._movable_dim :]
             if not agent.silent:
                 scenario_action.append(action)
             self.raw_env._set_action(scenario_action, agent, space)
-        self.world.step()
+        if self.thesis_code:
+            fork_world_step(self.world)
+        else:
+            self.world.step()
         self.steps += 1
         self.raw_env.steps = self.steps
 
         success = bool(self.scenario.is_success(self.world))
-        reward = float(self.scenario.shared_reward(self.world)) + (SUCCESS_BONUS if success else 0.0)
+        bonus = SUCCESS_BONUS if success else 0.0
+        agent_rewards = self.scenario.agent_rewards(self.world, self.thesis_code)
         truncated = (not success) and self.steps >= self.max_cycles
         done = success or truncated
         observations = self._observations()
-        rewards = {a: reward for a in self.agents}
+        rewards = {agent.name: float(r) + bonus for agent, r in zip(self._world_agents, agent_rewards)}
         terminations = {a: success for a in self.agents}
         truncations = {a: truncated for a in self.agents}
         infos = {a: ({"is_success": success} if done else {}) for a in self.agents}

@@ -51,7 +51,7 @@ def unknown_task_message(task: str) -> str:
     return message
 
 
-_THESIS_KWARGS = ("max_cycles", "render_mode", "dynamic_rescaling")
+_THESIS_KWARGS = ("max_cycles", "render_mode", "dynamic_rescaling", "thesis_code")
 
 
 def known_tasks() -> tuple[str, ...]:
@@ -75,7 +75,8 @@ def make_parallel_env(task: str, **kwargs: Any) -> ParallelEnv:
 
     :param task: a thesis task (``speaker_listener``, ``reference``, ``spread``) or an mpe2 module name
         (e.g. ``simple_spread_v3`` on mpe2 1.1, ``simple_spread_v4`` on 1.2; :data:`MPE2_TASKS`)
-    :param kwargs: passed to the environment (``max_cycles``, ``render_mode``, ``N`` where mpe2 has it, ...)
+    :param kwargs: passed to the environment (``max_cycles``, ``render_mode``, ``N`` where mpe2 has it, ...;
+        the thesis tasks take ``thesis_code=True`` for the thesis code's version of the task, docs/deviations.md)
     :return: the environment
     """
     if not isinstance(task, str):

@@ -63,7 +63,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param model_batch_size: agent-model batch size
     :param model_window: agent models train on the most recent ``model_window`` transitions
     :param model_entropy_coef: entropy bonus of the agent-model loss (lambda of eq 2.27)
-    :param thesis_code_compat: the thesis code's semantics instead of the thesis text's (docs/deviations.md)
+    :param thesis_code_compat: the thesis code's semantics instead of the thesis text's (docs/deviations.md): its
+        algorithm and, for a thesis task given by name, its tasks (``thesis_code=True`` of the task)
     :param policy_kwargs: passed to the policy (``net_arch``, ``activation_fn``, ``box_noise_std``)
     :param n_envs: env copies of a task name given as ``env`` (default 32, the zoo's: the same VecEnv as
         ``make_vec_env(task, 32, seed=seed)``, batched where the task allows); other envs keep their own copies
@@ -180,6 +181,10 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         )
         if _init_setup_model:
             self._setup_model()
+
+    def _thesis_code_tasks(self) -> bool:
+        # the thesis code's semantics include its tasks: a task name given as env is built as the code's fork has it
+        return bool(self.thesis_code_compat)
 
     # -- the update: Algorithm 2 (Algorithm 3 for Rec-MADDPG), all agents at once ----------------------------
     def train(self, gradient_steps: int, batch_size: int) -> None:

@@ -26,7 +26,7 @@ from stable_baselines3.common.type_aliases import TrainFreq
 from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
 from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.common.utils import keep_freed_memory
-from sb3_marl.envs import known_tasks, make_vec_env, unknown_task_message
+from sb3_marl.envs import THESIS_TASKS, known_tasks, make_vec_env, unknown_task_message
 from sb3_marl.envs.batched import BatchedParticleVecEnv
 from sb3_marl.envs.vec_env import BACKENDS
 from sb3_marl.zoo import checkpoint as ckpt
@@ -217,6 +217,9 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     )
     env_kwargs = dict(hyperparams.pop("env_kwargs", {}) or {})
     env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
+    if hyperparams.get("thesis_code_compat") and args.task in THESIS_TASKS:
+        # the thesis code's semantics include its tasks (as the library does for a task name; run.yml records it)
+        env_kwargs.setdefault("thesis_code", True)
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
 
     label = algo_label(algo, hyperparams)
