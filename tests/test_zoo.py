@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
+from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.zoo import enjoy, train
@@ -98,9 +99,9 @@ def test_train_writes_the_run_layout(tmp_path, task):
         f"{task}/config.yml",
         f"{task}/args.yml",
         "rl_model_1000_steps.zip",
-        "replay_buffer.pkl",
     ):
         assert (run / name).exists(), name
+    assert not glob.glob(str(run / "replay_buffer*"))  # a finished run deletes its buffers (rl_zoo3 keeps none)
     assert not glob.glob(str(run / "*.tmp*"))  # nothing half-written is left
     data = np.load(run / "evaluations.npz")
     assert data["timesteps"].tolist() == [1000, 2000]
@@ -177,7 +178,8 @@ def _cli(tmp_path, *args):
 
 
 def _params(path):
-    return [p.detach().clone() for p in MADDPG.load(path).policy.parameters()]
+    _, params, _ = load_from_zip_file(str(path), device="cpu")
+    return list(params["policy"].values())
 
 
 def _checkpointed(run_dir, step: int) -> bool:
@@ -425,7 +427,9 @@ def _unfinish(run_dir):
         yaml.safe_dump(run, f)
 
 
+# --save-replay-buffer: these runs are "unfinished" afterwards, as if interrupted, and resumed from their buffers
 SHORT = ["--task", "speaker_listener", "--algo", "maddpg", *FAST_MADDPG, "-n", "1200", "--eval-freq", "400"]
+SHORT += ["--save-replay-buffer"]
 
 
 def test_resume_passes_over_a_damaged_checkpoint_and_reports_it(tmp_path, capsys):

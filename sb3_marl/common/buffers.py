@@ -78,8 +78,7 @@ class MultiAgentReplayBuffer(BaseBuffer):
     """FIFO episodic replay of joint transitions.
 
     :param n_episodes: capacity in episodes
-    :param max_episode_steps: the time axis; a longer episode continues in a new row (its hidden-state history
-        restarts there)
+    :param max_episode_steps: the time axis: the longest episode (a longer one is an error, not split)
     :param agent_spec: the agents
     :param observation_model: the other-agent observation model of every agent's view
     :param device: torch device of the samples
@@ -169,6 +168,14 @@ class MultiAgentReplayBuffer(BaseBuffer):
         self._env_steps = np.zeros(n_envs, dtype=np.int64)
         self.n_envs = n_envs
 
+    def start_new_episodes(self) -> None:
+        """The envs start new episodes without ending the running ones (a resume that could not restore their
+        states): each running episode ends where it is, as a truncated one, and the next step opens a new row."""
+        for k in np.flatnonzero(self._env_steps > 0):
+            self._env_rows[k] = -1
+            self._env_rows[k] = self._allocate_row()
+            self._env_steps[k] = 0
+
     def size(self) -> int:
         """Stored transitions."""
         return int(self.lengths.sum())
@@ -187,6 +194,53 @@ class MultiAgentReplayBuffer(BaseBuffer):
         for group in (self.obs_noise, self.observed_actions):
             arrays.extend(group or [])
         return int(sum(a.nbytes for a in arrays))
+
+    # -- pickling: only the rows written so far ---------------------------------------------------------
+    #: the arrays with one row per episode (the noise groups are lists of them)
+    _ROW_ARRAYS = ("observations", "actions", "rewards", "terminated", "lengths")
+    _ROW_GROUPS = ("obs_noise", "observed_actions")
+
+    def stored_rows(self) -> int:
+        """Rows written so far: all of them once the FIFO has wrapped, else the rows before the next one."""
+        return self.n_episodes if self.full else self.pos
+
+    def stored_nbytes(self) -> int:
+        """Bytes of the rows written so far: what a pickle of the buffer holds (a checkpoint's size)."""
+        rows = self.stored_rows()
+        arrays = [getattr(self, key) for key in self._ROW_ARRAYS]
+        for key in self._ROW_GROUPS:
+            arrays.extend(getattr(self, key) or [])
+        return int(sum(a[:rows].nbytes for a in arrays) + self._recent.nbytes)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The arrays are preallocated for the whole capacity; rows past stored_rows() were never written (zeros),
+        # so a pickle holds only the rows before it and __setstate__ pads them back: the same arrays, bit for bit.
+        state = self.__dict__.copy()
+        rows = self.stored_rows()
+        for key in self._ROW_ARRAYS:
+            state[key] = state[key][:rows]
+        for key in self._ROW_GROUPS:
+            if state[key] is not None:
+                state[key] = [a[:rows] for a in state[key]]
+        state["_pickled_rows"] = rows
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        rows = state.pop("_pickled_rows", None)
+        self.__dict__.update(state)
+        if rows is None:  # a buffer pickled whole (before lean checkpoints)
+            return
+
+        def padded(stored: np.ndarray) -> np.ndarray:
+            full = np.zeros((self.n_episodes, *stored.shape[1:]), dtype=stored.dtype)
+            full[:rows] = stored
+            return full
+
+        for key in self._ROW_ARRAYS:
+            setattr(self, key, padded(getattr(self, key)))
+        for key in self._ROW_GROUPS:
+            if getattr(self, key) is not None:
+                setattr(self, key, [padded(a) for a in getattr(self, key)])
 
     def joint_obs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([np.asarray(obs[name], dtype=np.float32) for name in self.spec.names], axis=-1)
@@ -251,7 +305,14 @@ class MultiAgentReplayBuffer(BaseBuffer):
         self.n_added += n_envs
 
         self._env_steps = steps + 1
-        for k in np.flatnonzero(done | (self._env_steps >= self.max_episode_steps)):
+        overrun = np.flatnonzero(~done & (self._env_steps >= self.max_episode_steps))
+        if len(overrun):
+            raise ValueError(
+                f"an episode of env copy {int(overrun[0])} ran {self.max_episode_steps} steps without ending: the "
+                f"replay storage keeps whole episodes of at most max_episode_steps={self.max_episode_steps} steps; "
+                "give the algorithm max_episode_steps=N, the env's longest episode"
+            )
+        for k in np.flatnonzero(done):
             self._env_rows[k] = -1
             self._env_rows[k] = self._allocate_row()
             self._env_steps[k] = 0

@@ -47,6 +47,49 @@ def positive_float(name: str, value: Any, allow_zero: bool = False) -> float:
     return float(value)
 
 
+def resolve_max_episode_steps(given: int | None, from_env: int | None) -> int:
+    """The replay storage's time axis: ``max_episode_steps`` where given, else the env's episode limit (mpe2's
+    ``max_cycles``, a ``max_episode_steps`` attribute); an env that tells none needs it given (no guess)."""
+    if given is not None:
+        return positive_int("max_episode_steps", given)
+    if from_env is None:
+        raise ValueError(
+            "the env does not tell its episode length (no max_cycles or max_episode_steps attribute): pass "
+            "max_episode_steps=N, the longest episode it runs (the replay storage keeps whole episodes)"
+        )
+    return int(from_env)
+
+
+def _algorithms() -> list[type]:
+    out, todo = [], [MultiAgentOffPolicyAlgorithm]
+    while todo:
+        for sub in todo.pop().__subclasses__():
+            out.append(sub)
+            todo.append(sub)
+    return out
+
+
+def check_saved_algorithm(cls: type, policy_class: Any, path: Any) -> None:
+    """Refuse a saved model whose policy belongs to another algorithm (e.g. ``RecMADDPG.load`` of a MADDPG file).
+
+    The file's algorithm is the one with the most specific policy class the saved policy derives from (Rec-MADDPG's
+    derives from MADDPG's).
+    """
+    if not isinstance(policy_class, type):
+        return
+    bases = {base: algo for algo in reversed(_algorithms()) for base in algo.policy_aliases.values()}
+    matching = [base for base in bases if issubclass(policy_class, base)]
+    if not matching:
+        return
+    closest = max(matching, key=lambda base: len(base.__mro__))
+    if closest not in cls.policy_aliases.values():
+        owner = bases[closest].__name__
+        raise ValueError(
+            f"{path} holds a {owner} model (policy {policy_class.__name__}), not a {cls.__name__} one: "
+            f"load it with {owner}.load"
+        )
+
+
 def _env_attr(env: VecEnv, name: str) -> Any:
     """The first copy's attribute ``name`` of a VecEnv, None where it has none."""
     try:
@@ -59,7 +102,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
     """Base of MADDPG and Rec-MADDPG: SB3's parameters, see :class:`sb3_marl.MADDPG`."""
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
-    #: episode length used when the env does not tell its own (mpe2's default ``max_cycles``)
+    #: the episode length of the warm-up rule (``learning_starts = batch_size x 25``: mpe2's default ``max_cycles``)
     default_max_episode_steps = 25
     #: env copies a task name gets: the zoo's ``n_envs`` for every task (its YAML files; a test keeps them equal)
     default_n_envs = 32
@@ -78,6 +121,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         gradient_steps: int,
         policy_kwargs: dict[str, Any] | None = None,
         n_envs: int | None = None,
+        max_episode_steps: int | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -109,8 +153,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         if env is not None:
             env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed, thesis_code=self._thesis_code_tasks())
             self.agent_spec: AgentSpec = get_agent_spec(env)
-            #: the time axis of the episodic replay storage
-            self.max_episode_steps = int(get_max_episode_steps(env) or self.default_max_episode_steps)
+            #: the time axis of the episodic replay storage: the longest episode, given or the env's own
+            self.max_episode_steps = resolve_max_episode_steps(max_episode_steps, get_max_episode_steps(env))
 
         super().__init__(
             policy=policy,
@@ -212,15 +256,25 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
     # -- model -----------------------------------------------------------------------------------------
     @classmethod
     def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, **kwargs: Any):  # type: ignore[override]
-        """SB3's ``load``; a task name as ``env`` gets as many copies as the model was saved with."""
+        """SB3's ``load``; a task name as ``env`` gets as many copies as the model was saved with. A file of another
+        algorithm is refused, naming it; hyperparameters given as ``kwargs`` replace the saved ones (SB3's rule),
+        the critics' and agent models' learning rates included.
+        """
+        data, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+        if hasattr(path, "seek"):
+            path.seek(0)
+        data = data or {}
+        check_saved_algorithm(cls, data.get("policy_class"), path)
         if isinstance(env, str):
-            data, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
-            if hasattr(path, "seek"):
-                path.seek(0)
-            data = data or {}
             n_envs = int(data.get("n_envs") or cls.default_n_envs)
             env = cls._wrap_env(env, n_envs=n_envs, thesis_code=bool(data.get("thesis_code_compat", False)))
-        return super().load(path, env=env, **kwargs)
+        model = super().load(path, env=env, **kwargs)
+        model._sync_optimizer_learning_rates()
+        return model
+
+    def _sync_optimizer_learning_rates(self) -> None:
+        """After loading: optimizers whose learning rate is a constant hyperparameter take the model's value (a
+        loaded optimizer state brings the saved one). The actors' follows ``learning_rate`` at every update."""
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         buffer = load_from_pkl(path, self.verbose)
@@ -317,6 +371,14 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         """
         # TensorBoard runs are named after the algorithm (MADDPG_1, RecMADDPG_1), as SB3's are.
         tb_log_name = tb_log_name or type(self).__name__
+        end = total_timesteps if reset_num_timesteps else self.num_timesteps + total_timesteps
+        if end <= self.learning_starts and self._n_updates == 0:
+            warnings.warn(
+                f"{type(self).__name__}.learn({total_timesteps:,}) ends at {end:,} env steps, at or before "
+                f"learning_starts = {self.learning_starts:,} (the first update): no update will be made; set "
+                "learning_starts lower or learn longer",
+                stacklevel=2,
+            )
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )

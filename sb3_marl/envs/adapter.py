@@ -69,7 +69,10 @@ class MultiAgentEnv(gym.Env):
         self.render_mode = getattr(env, "render_mode", None)
         self.metadata = dict(getattr(env, "metadata", {}))
         #: the episode length limit where the env has one (mpe2's ``max_cycles``), else None
-        self.max_episode_steps: int | None = getattr(getattr(env, "unwrapped", env), "max_cycles", None)
+        inner = getattr(env, "unwrapped", env)
+        self.max_episode_steps: int | None = getattr(inner, "max_cycles", None) or getattr(
+            inner, "max_episode_steps", None
+        )
         #: a thesis task as the thesis code's env fork has it (True) or as the text has it (False); None: no thesis task
         self.thesis_code: bool | None = getattr(getattr(env, "unwrapped", env), "thesis_code", None)
         self._episode_returns = np.zeros(spec.n_agents)

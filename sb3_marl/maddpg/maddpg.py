@@ -66,6 +66,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param thesis_code_compat: the thesis code's semantics instead of the thesis text's (docs/deviations.md): its
         algorithm and, for a thesis task given by name, its tasks (``thesis_code=True`` of the task)
     :param policy_kwargs: passed to the policy (``net_arch``, ``activation_fn``, ``box_noise_std``)
+    :param max_episode_steps: the longest episode the env runs (the time axis of the episodic replay storage);
+        default: the env's own limit (``max_cycles``, or a ``max_episode_steps`` attribute), required where it has none
     :param n_envs: env copies of a task name given as ``env`` (default 32, the zoo's: the same VecEnv as
         ``make_vec_env(task, 32, seed=seed)``, batched where the task allows); other envs keep their own copies
     :param fast_cpu: when the model is set up, switch this process to the CPU settings training runs fastest with:
@@ -119,6 +121,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         thesis_code_compat: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         n_envs: int | None = None,
+        max_episode_steps: int | None = None,
         fast_cpu: bool = True,
         compile_agent_models: bool = False,
         stats_window_size: int = 100,
@@ -128,6 +131,11 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        if env is None and _init_setup_model:  # load() builds the model without an env and sets it up itself
+            raise ValueError(
+                f"{type(self).__name__} needs an env: a task name (e.g. 'spread'), a PettingZoo ParallelEnv, a "
+                "MultiAgentEnv or a VecEnv of them"
+            )
         validate_noise(other_obs_sigma, other_act_tau)
         if critic_inputs not in CRITIC_INPUTS:
             raise ValueError(f"critic_inputs must be one of {CRITIC_INPUTS}, got {critic_inputs!r}")
@@ -173,6 +181,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             gradient_steps=gradient_steps,
             policy_kwargs=policy_kwargs,
             n_envs=n_envs,
+            max_episode_steps=max_episode_steps,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -181,6 +190,14 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         )
         if _init_setup_model:
             self._setup_model()
+
+    def _sync_optimizer_learning_rates(self) -> None:
+        for optimizer, lr in (
+            (self.policy.critic_optimizer, self.critic_learning_rate),
+            (self.policy.model_optimizer, self.model_learning_rate),
+        ):
+            for group in optimizer.param_groups if optimizer is not None else []:
+                group["lr"] = lr
 
     def _thesis_code_tasks(self) -> bool:
         # the thesis code's semantics include its tasks: a task name given as env is built as the code's fork has it

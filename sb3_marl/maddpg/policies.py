@@ -101,6 +101,8 @@ class MADDPGPolicy(BasePolicy):
             raise ValueError(f"critic_inputs must be one of {CRITIC_INPUTS}, got {critic_inputs!r}")
         self.agent_spec = agent_spec
         self.net_arch = [64, 64] if net_arch is None else list(net_arch)
+        if not all(isinstance(width, int) and not isinstance(width, bool) and width > 0 for width in self.net_arch):
+            raise ValueError(f"net_arch must be a list of positive layer widths, e.g. [64, 64]; got {net_arch!r}")
         self.activation_fn = activation_fn
         self.critic_inputs = critic_inputs
         self.use_agent_models = use_agent_models

@@ -2,27 +2,33 @@
 
 A checkpoint at env step K is ``rl_model_K_steps.zip`` (parameters, optimizers, counters),
 ``rl_model_K_steps.state.pkl`` (RNG states, the envs' and Monitors' states, the callbacks' state) and the
-replay buffer. Two buffers are kept: ``replay_buffer.pkl`` of the newest checkpoint and
-``replay_buffer.prev.pkl`` of the one before (a buffer is the large file: up to 1.2 GB for Rec-MADDPG on spread
-with noise, so two and not more). Every file is written to a temporary name and renamed, the buffer last: the
-buffer names its own step, and the model and state files of that step are complete when the buffer is, so a
-crash at any moment leaves a consistent checkpoint. On resume a damaged file (truncated, unreadable) is reported
-and the newest intact checkpoint is taken instead.
+replay buffer. At most two buffers are kept (``keep_buffers``): ``replay_buffer.pkl`` of the newest checkpoint and
+``replay_buffer.prev.pkl`` of the one before; a buffer pickles only the rows written so far, so its size grows with
+the run up to the buffer's capacity (docs/zoo.md has the figures), and a finished run deletes them. Every file is
+written to a temporary name and renamed, the buffer last: the buffer names its own step, and the model and state
+files of that step are complete when the buffer is, so a crash at any moment leaves a consistent checkpoint; a
+failed write (a full disk) removes its temporary file and keeps the checkpoint before it. On resume every file is
+verified by reading it whole; a damaged one is reported and the newest intact checkpoint is taken instead, and a
+checkpoint whose buffer was deleted is resumed with an empty buffer, with a warning.
 """
 
 from __future__ import annotations
 
 import copy
+import errno
+import glob
 import os
 import pickle
 import random
+import re
+import shutil
 import zipfile
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 
 from sb3_marl.common.callbacks import atomic_model_save
 from sb3_marl.envs.batched import BatchedParticleVecEnv
@@ -86,10 +92,54 @@ def set_env_states(vec_env: Any, states: list[dict[str, Any]] | dict[str, Any]) 
             setattr(env, key, copy.deepcopy(value))
 
 
-def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool = True) -> int:
+class CheckpointWriteError(Exception):
+    """A checkpoint could not be written (e.g. a full disk); the message says what and how much space it needed."""
+
+
+def _write_failed(err: OSError, run_dir: str, what: str, needed: int) -> CheckpointWriteError:
+    for tmp in glob.glob(os.path.join(run_dir, "*.tmp")) + glob.glob(os.path.join(run_dir, "*.tmp.zip")):
+        os.remove(tmp)
+    if err.errno == errno.ENOSPC:
+        free = shutil.disk_usage(run_dir).free
+        return CheckpointWriteError(
+            f"no space left on the device of {run_dir} while writing {what}: it needs about {needed / 1e6:,.0f} MB, "
+            f"{free / 1e6:,.0f} MB are free; the previous checkpoint is kept (free space, then --resume)"
+        )
+    return CheckpointWriteError(f"cannot write {what} in {run_dir}: {err.strerror or err}")
+
+
+def save_checkpoint(
+    model: Any, run_dir: str, extra: dict[str, Any], exact: bool = True, keep_buffers: int = 2
+) -> int:
     """Write a checkpoint of ``model`` at its current step; ``exact=False`` (e.g. after Ctrl-C, when the envs
-    may be mid-step) drops the env states, and the resumed run starts new episodes."""
+    may be mid-step) drops the env states, and the resumed run starts new episodes.
+
+    :param keep_buffers: replay buffers kept, 1 (the newest) or 2 (also the previous checkpoint's)
+    :raise CheckpointWriteError: a file could not be written; its temporary file is removed, the previous
+        checkpoint is intact
+    """
     step = int(model.num_timesteps)
+    if not os.path.isdir(run_dir):
+        raise CheckpointWriteError(f"the run folder {run_dir} was removed; the run stops here and writes nothing more")
+    try:
+        _save_checkpoint_files(model, run_dir, step, extra, exact, keep_buffers)
+    except OSError as err:
+        needed = model.replay_buffer.stored_nbytes()
+        raise _write_failed(err, run_dir, f"the checkpoint at {step:,} env steps", needed) from None
+    return step
+
+
+def remove_buffers(run_dir: str) -> None:
+    """Delete the checkpoints' replay buffers (a finished run keeps its models, as rl_zoo3 keeps no buffer)."""
+    for name in (BUFFER_FILE, PREV_BUFFER_FILE):
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            os.remove(path)
+
+
+def _save_checkpoint_files(
+    model: Any, run_dir: str, step: int, extra: dict[str, Any], exact: bool, keep_buffers: int
+) -> None:
     atomic_model_save(model, model_path(run_dir, step))
     state = {
         "step": step,
@@ -106,11 +156,15 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
     model.replay_buffer.checkpoint_step = step
     tmp = os.path.join(run_dir, BUFFER_FILE + ".tmp")
     save_to_pkl(tmp, model.replay_buffer)
-    current = os.path.join(run_dir, BUFFER_FILE)
+    current, prev = os.path.join(run_dir, BUFFER_FILE), os.path.join(run_dir, PREV_BUFFER_FILE)
     if os.path.exists(current):
-        os.replace(current, os.path.join(run_dir, PREV_BUFFER_FILE))
+        if keep_buffers >= 2:
+            os.replace(current, prev)
+        else:
+            os.remove(current)
+    if keep_buffers < 2 and os.path.exists(prev):
+        os.remove(prev)
     os.replace(tmp, current)
-    return step
 
 
 class DamagedCheckpoint(Exception):
@@ -121,51 +175,92 @@ class DamagedCheckpoint(Exception):
 READ_ERRORS = (pickle.UnpicklingError, EOFError, OSError, ValueError, AttributeError, ImportError, IndexError, KeyError)
 
 
-def _intact(run_dir: str, name: str) -> tuple[int, Any]:
-    """``(step, buffer)`` of the checkpoint whose buffer is ``name``; DamagedCheckpoint naming the bad file."""
+def checkpoint_steps(run_dir: str) -> list[int]:
+    """The env steps of the checkpoint models in a run folder, newest first."""
+    steps = []
+    for path in glob.glob(os.path.join(run_dir, "rl_model_*_steps.zip")):
+        match = re.fullmatch(r"rl_model_(\d+)_steps\.zip", os.path.basename(path))
+        if match:
+            steps.append(int(match.group(1)))
+    return sorted(steps, reverse=True)
+
+
+def verify_model_file(path: str) -> None:
+    """Read a saved model whole (data, parameters, optimizer states); DamagedCheckpoint when it cannot be read.
+
+    A zip's own check (``testzip``) passes some truncated files; loading every entry does not.
+    """
+    try:
+        data, params, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+    except (zipfile.BadZipFile, AssertionError, RuntimeError, *READ_ERRORS) as err:
+        raise DamagedCheckpoint(f"{path} is damaged ({type(err).__name__}: {err})") from None
+    if not data or not params:
+        raise DamagedCheckpoint(f"{path} is damaged (no parameters in it)")
+
+
+def _buffer_of(run_dir: str, name: str, problems: list[str]) -> tuple[int, Any] | None:
+    """``(step, buffer)`` of a buffer file, None when it is absent or damaged (then ``problems`` says why)."""
     path = os.path.join(run_dir, name)
+    if not os.path.exists(path):
+        return None
     try:
         buffer = load_from_pkl(path)
     except READ_ERRORS as err:
-        raise DamagedCheckpoint(f"{path} is damaged ({type(err).__name__}: {err})") from None
+        problems.append(f"{path} is damaged ({type(err).__name__}: {err})")
+        return None
     step = getattr(buffer, "checkpoint_step", None)
     if step is None:
-        raise DamagedCheckpoint(f"{path} is not a checkpoint's replay buffer (it names no step)")
-    for part in (model_path(run_dir, step), state_path(run_dir, step)):
-        if not os.path.exists(part):
-            raise DamagedCheckpoint(f"{part} is missing (the checkpoint of {path})")
+        problems.append(f"{path} is not a checkpoint's replay buffer (it names no step)")
+        return None
+    return int(step), buffer
+
+
+def _intact_model_and_state(run_dir: str, step: int, problems: list[str]) -> bool:
     try:
-        with zipfile.ZipFile(model_path(run_dir, step)) as archive:
-            bad = archive.testzip()
-        if bad is not None:
-            raise zipfile.BadZipFile(f"bad entry {bad}")
-        load_state(run_dir, step)
-    except (zipfile.BadZipFile, *READ_ERRORS) as err:
-        raise DamagedCheckpoint(
-            f"the checkpoint at {step:,} env steps is damaged ({type(err).__name__}: {err})"
-        ) from None
-    return step, buffer
+        verify_model_file(model_path(run_dir, step))
+        if not os.path.exists(state_path(run_dir, step)):
+            raise DamagedCheckpoint(f"{state_path(run_dir, step)} is missing")
+        try:
+            load_state(run_dir, step)
+        except READ_ERRORS as err:
+            raise DamagedCheckpoint(f"{state_path(run_dir, step)} is damaged ({type(err).__name__}: {err})") from None
+    except DamagedCheckpoint as err:
+        problems.append(f"the checkpoint at {step:,} env steps: {err}")
+        return False
+    return True
 
 
 def latest_checkpoint(run_dir: str, damaged: list[str] | None = None) -> tuple[int, Any] | None:
-    """``(step, replay buffer)`` of the newest intact checkpoint, or None when there is none.
+    """``(step, replay buffer or None)`` to resume from, or None when the run folder holds no checkpoint model.
 
-    :param damaged: where to append a message for each damaged checkpoint passed over
-    :raise DamagedCheckpoint: checkpoint files exist but none of them is intact
+    The newest checkpoint whose model, state and buffer are intact; when no buffer file is left (deleted to free
+    space), the newest intact model and state with ``None`` for the buffer (the caller warns: training goes on from
+    an empty buffer). A checkpoint is never taken for absent when its files exist: every file is read whole, and
+    damaged buffers with no intact one are an error (deleting them is the user's choice).
+
+    :param damaged: where to append a message for each damaged file passed over
+    :raise DamagedCheckpoint: checkpoint models exist but none of them is intact
     """
-    problems = []
-    for name in (BUFFER_FILE, PREV_BUFFER_FILE):
-        if os.path.exists(os.path.join(run_dir, name)):
-            try:
-                found = _intact(run_dir, name)
-            except DamagedCheckpoint as err:
-                problems.append(str(err))
-                continue
-            if damaged is not None:
-                damaged.extend(problems)
-            return found
-    if problems:
-        raise DamagedCheckpoint("; ".join(problems) + "; no intact checkpoint is left to resume from")
+    problems: list[str] = []
+    steps = checkpoint_steps(run_dir)
+    buffers = dict(found for name in (BUFFER_FILE, PREV_BUFFER_FILE) if (found := _buffer_of(run_dir, name, problems)))
+    intact = [step for step in steps if _intact_model_and_state(run_dir, step, problems)]
+    if damaged is not None:
+        damaged.extend(problems)
+    for step in intact:
+        if step in buffers:
+            return step, buffers[step]
+    buffer_files = [name for name in (BUFFER_FILE, PREV_BUFFER_FILE) if os.path.exists(os.path.join(run_dir, name))]
+    if intact and not buffer_files:
+        return intact[0], None
+    if steps:
+        hint = ""
+        if intact:
+            hint = (
+                f" (delete {' and '.join(buffer_files)} to resume from the model at {intact[0]:,} env steps with an "
+                "empty replay buffer)"
+            )
+        raise DamagedCheckpoint("; ".join(problems) + "; no intact checkpoint is left to resume from" + hint)
     return None
 
 
@@ -182,13 +277,16 @@ def load_checkpoint(cls: type, run_dir: str, step: int, buffer: Any, env: Any, d
     """
     # force_reset=False keeps the observation the envs are at (their states are restored below)
     model = cls.load(model_path(run_dir, step), env=env, device=device, force_reset=False)
-    buffer.device = model.device
-    model.replay_buffer = buffer
+    if buffer is not None:  # else the empty buffer load() made (the caller has warned)
+        buffer.device = model.device
+        model.replay_buffer = buffer
     state = load_state(run_dir, step)
-    if state["exact"] and state["envs"] is not None:
+    if buffer is not None and state["exact"] and state["envs"] is not None:
         set_env_states(env, state["envs"])
     else:
         model._last_obs = None  # start new episodes (the envs were interrupted mid-step)
+        if buffer is not None:
+            buffer.start_new_episodes()  # the episodes they were in end where the buffer has them
     restore_rng(state)
     return model, state
 

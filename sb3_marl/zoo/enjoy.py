@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 
 import numpy as np
 import torch as th
@@ -90,6 +91,15 @@ def enjoy(args: argparse.Namespace) -> int:
         raise UserError(f"--n-episodes must be >= 1, got {args.n_episodes}")
     if args.gif is not None and not args.gif.endswith(".gif"):
         raise UserError(f"--gif must name a .gif file, got {args.gif!r}")
+    if args.gif is not None:  # checked before any episode is rendered
+        folder = os.path.dirname(os.path.abspath(args.gif))
+        if not os.path.isdir(folder):
+            raise UserError(f"--gif {args.gif}: the folder {folder} does not exist")
+        try:
+            with tempfile.TemporaryFile(dir=folder):
+                pass
+        except OSError as err:
+            raise UserError(f"--gif {args.gif}: cannot write in {folder} ({err.strerror or err})") from None
     run_dir = find_run(args)
     with open(os.path.join(run_dir, RUN_FILE)) as f:
         run = yaml.safe_load(f)

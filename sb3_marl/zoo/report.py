@@ -70,6 +70,8 @@ def summarize(runs: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]
     rows = []
     for (task, kind, level, algo), members in sorted(groups.items()):
         row = {"task": task, "noise_kind": kind, "noise_level": level, "algo": algo, "n_seeds": len(members)}
+        # runs that never updated (they ended before learning_starts): their figures are the untrained policy's
+        row["untrained_seeds"] = sorted(m["seed"] for m in members if str(m.get("updates", "")).strip() == "0")
         for metric in ("final_success", "final_return", "last10_success", "last10_return"):
             mean, low, high = bootstrap_ci([m[metric] for m in members], seed=seed)
             row.update({metric: mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
@@ -124,6 +126,15 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
                 f"{_fmt(r, 'final_success')} | {_fmt(r, 'final_return')} | {_fmt(r, 'last10_success')} | "
                 f"{_fmt_p(p_s)} | {_fmt_p(p_r)} |"
             )
+        untrained = [r for r in rows if r["task"] == task and r["untrained_seeds"]]
+        for r in untrained:
+            lines.append(
+                f"**Not trained**: {r['algo']} ({r['noise_kind']} {r['noise_level']:g}) seeds "
+                f"{', '.join(map(str, r['untrained_seeds']))} made no update (the run ended before learning_starts): "
+                "these figures are the untrained policy's."
+            )
+        if untrained:
+            lines.append("")
         lines.append("")
     tmp = os.path.join(out_dir, "report.md.tmp")
     with open(tmp, "w") as f:

@@ -51,6 +51,7 @@ COLUMNS = (
     "final_success",
     "final_return",
     "wall_time",
+    "updates",
     "error",
 )
 
@@ -118,6 +119,16 @@ def final_figures(run_dir: str) -> tuple[float, float]:
         return float(data["successes"][-1].mean()), float(data["results"][-1].mean())
 
 
+def run_updates(run_dir: str) -> int | None:
+    """The update rounds a finished run made (``run.yml``'s ``n_updates``; None for runs that predate it)."""
+    try:
+        with open(os.path.join(run_dir, RUN_FILE)) as f:
+            value = (yaml.safe_load(f) or {}).get("n_updates")
+    except (OSError, yaml.YAMLError):
+        return None
+    return None if value is None else int(value)
+
+
 def run_status(run_dir: str) -> str:
     """``finished``, ``interrupted`` (a folder to resume) or ``new``."""
     run_file = os.path.join(run_dir, RUN_FILE)
@@ -151,6 +162,7 @@ def run_cell(cell: Cell, log_folder: str, passthrough: list[str], threads: int) 
             cell.results.update(status=f"failed (exit {proc.returncode})", error=" | ".join(tail))
     success, ret = final_figures(run_dir)
     cell.results.update(run_dir=run_dir, final_success=success, final_return=ret, wall_time=time.time() - start)
+    cell.results["updates"] = run_updates(run_dir)
     return cell
 
 
@@ -351,16 +363,24 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.log_folder, exist_ok=True)
     results_path = os.path.join(args.log_folder, RESULTS_FILE)
     kept = read_results(results_path)  # rows of other sweeps into this folder stay
-    # threads per run so that workers x threads fits the cores
+    # threads per run so that workers x threads fits the cores, unless the zoo flags say
     threads = max(1, (os.cpu_count() or 1) // args.workers)
+    if "--threads" in passthrough:
+        k = passthrough.index("--threads")
+        value = passthrough[k + 1] if k + 1 < len(passthrough) else ""
+        if not value.isdigit() or int(value) < 1:
+            parser.error(f"--threads must be an integer >= 1, got {value!r}")
+        threads, passthrough = int(value), passthrough[:k] + passthrough[k + 2 :]
     print(
         f"{len(cells)} runs on {args.backend}, {args.workers} at a time, {threads} thread(s) each; "
         f"results: {results_path}"
     )
 
     def on_done(cell: Cell) -> None:
+        untrained = cell.results.get("updates") == 0
         print(
-            f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success {cell.results['final_success']:.2f}",
+            f"{cell.algo:>10} {cell.name}: {cell.results['status']}, final success {cell.results['final_success']:.2f}"
+            + (": NO UPDATE MADE (the run ended before learning_starts)" if untrained else ""),
             flush=True,
         )
         write_results(cells, results_path, kept)

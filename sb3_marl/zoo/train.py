@@ -11,7 +11,10 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import sys
+import tempfile
+import threading
 import time
 from typing import Any
 
@@ -55,6 +58,59 @@ class UserError(Exception):
     """A mistake on the command line: printed as one message, exit code 2."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what SLURM, Ray and ``timeout`` send) handled as Ctrl-C: a checkpoint, then exit 128 + 15."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated(signum)
+
+
+class RunFolderGuard(BaseCallback):
+    """Stops the run with an error when its folder (its ``run.yml``) disappears mid-run, instead of writing the
+    rest of a run into a recreated, half-empty folder."""
+
+    def __init__(self, run_dir: str) -> None:
+        super().__init__()
+        self.run_file = os.path.join(run_dir, RUN_FILE)
+
+    def _on_step(self) -> bool:
+        if not os.path.isfile(self.run_file):
+            raise ckpt.CheckpointWriteError(
+                f"the run folder {os.path.dirname(self.run_file)} (its {RUN_FILE}) was removed during the run: it "
+                "stops here and writes nothing more"
+            )
+        return True
+
+
+def check_writable_folder(path: str, flag: str) -> None:
+    """``path`` is a folder we can write in, or one we can create: a UserError naming it otherwise. Nothing stays
+    written (a temporary file in the nearest existing folder, removed at once)."""
+    existing = os.path.abspath(path)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        raise UserError(f"{flag} {path}: {existing} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        raise UserError(f"{flag} {path}: cannot write in {existing} ({err.strerror or err})") from None
+
+
+def check_device(device: str | None) -> None:
+    if device is None:
+        return
+    try:
+        th.device(device)
+    except (RuntimeError, TypeError):
+        raise UserError(f"--device {device!r} is not a torch device; accepted: auto, cpu, cuda, cuda:N, mps") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_marl.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -96,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="env steps between two log tables (and progress lines when piped) on the console (default: 25,000)",
     )
     parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue an interrupted run")
+    parser.add_argument(
+        "--keep-buffers",
+        type=int,
+        default=2,
+        choices=(1, 2),
+        help="replay buffers kept beside the checkpoints: 2 (default: the newest and the previous one) or 1",
+    )
+    parser.add_argument(
+        "--save-replay-buffer",
+        action="store_true",
+        help="keep the checkpoints' replay buffers when the run finishes (rl_zoo3's flag; by default a finished run "
+        "deletes them and keeps its models)",
+    )
     parser.add_argument(
         "--backend",
         default="auto",
@@ -194,15 +263,16 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     algo, variant = resolve_algo(args.algo)
     conf_file = args.conf_file or default_config_file(algo)
     hyperparams = task_hyperparams(conf_file, args.task)
-    hyperparams.update(validate_hyperparams(parse_key_values(args.hyperparams, "-params"), "-params"))
+    overrides = validate_hyperparams(parse_key_values(args.hyperparams, "-params"), "-params")
+    hyperparams.update(overrides)
     # a variant's settings last, its policy_kwargs merged into the others (it adds to them, replacing none)
     for key, value in validate_hyperparams(variant, f"--algo {args.algo}").items():
         hyperparams[key] = {**hyperparams.get(key, {}), **value} if key == "policy_kwargs" else value
     check_algo_hyperparams(algo, hyperparams, "hyperparameters")
     if args.other_obs_sigma is not None:
-        hyperparams["other_obs_sigma"] = args.other_obs_sigma
+        hyperparams["other_obs_sigma"] = overrides["other_obs_sigma"] = args.other_obs_sigma
     if args.other_act_tau is not None:
-        hyperparams["other_act_tau"] = args.other_act_tau
+        hyperparams["other_act_tau"] = overrides["other_act_tau"] = args.other_act_tau
     try:
         validate_noise(hyperparams.get("other_obs_sigma", 0.0), hyperparams.get("other_act_tau"))
     except ValueError as err:
@@ -236,6 +306,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         run_id = next_run_id(algo_folder, args.task)
         name = f"{args.task}_{run_id}"
     tb_root = args.tensorboard_log or os.path.join(args.log_folder, "tensorboard")
+    check_writable_folder(args.log_folder, "-f/--log-folder")
+    check_writable_folder(tb_root, "-tb/--tensorboard-log")
     return {
         "run_dir": os.path.join(algo_folder, name),
         "algo": algo,
@@ -250,8 +322,13 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "tensorboard_dir": os.path.join(tb_root, args.task, f"{tensorboard_name(algo, label)}_{run_id}"),
         "tensorboard_root": tb_root,
         "trained_agent": args.trained_agent,
+        # what -i's saved model takes from the command line (its other hyperparameters are the file's)
+        "trained_agent_overrides": _yaml_safe(overrides) if args.trained_agent else {},
         "device": args.device or "cpu",
         "backend": args.backend,
+        "run_name_given": bool(args.run_name),
+        "keep_buffers": args.keep_buffers,
+        "save_replay_buffer": args.save_replay_buffer,
         "finished": False,
     }
 
@@ -272,9 +349,38 @@ def resolved_hyperparams(model: Any, given: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def claim_run_dir(run: dict[str, Any]) -> None:
+    """Create the run folder and its TensorBoard folder exclusively (``mkdir``), taking the next free ``<task>_<N>``
+    when another run started at the same moment took this one: runs started together never share a folder."""
+    algo_folder, task = os.path.dirname(run["run_dir"]), run["task"]
+    os.makedirs(algo_folder, exist_ok=True)
+    while True:
+        try:
+            os.mkdir(run["run_dir"])
+            break
+        except FileExistsError:
+            if run.get("run_name_given"):
+                message = f"run folder {run['run_dir']} exists; continue it with --resume, or pick another name"
+                raise UserError(message) from None
+            run_id = next_run_id(algo_folder, task)
+            run["run_dir"] = os.path.join(algo_folder, f"{task}_{run_id}")
+            tb_parent, tb_name = os.path.split(run["tensorboard_dir"])
+            run["tensorboard_dir"] = os.path.join(tb_parent, f"{tb_name.rsplit('_', 1)[0]}_{run_id}")
+    os.makedirs(os.path.dirname(run["tensorboard_dir"]), exist_ok=True)
+    base, k = run["tensorboard_dir"], 1
+    while True:
+        try:
+            os.mkdir(run["tensorboard_dir"])
+            return
+        except FileExistsError:  # a run of another log folder with the same TensorBoard folder and number
+            run["tensorboard_dir"] = f"{base}_{k}"
+            k += 1
+
+
 def write_run_files(
     run: dict[str, Any], args: argparse.Namespace, argv: list[str], hyperparams: dict[str, Any]
 ) -> None:
+    claim_run_dir(run)
     run_dir, task = run["run_dir"], run["task"]
     os.makedirs(os.path.join(run_dir, task), exist_ok=True)
     _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(hyperparams))
@@ -313,14 +419,30 @@ def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
             data, _, _ = load_from_zip_file(path, device="cpu")
             spec = data.get("agent_spec") if data else None
             if spec is not None and spec != env.get_attr("agent_spec", indices=[0])[0]:
-                raise ValueError(f"its agents {spec.to_dict()} are not the task's")
-            return cls.load(path, env=env, device=run["device"])
-        except (ValueError, KeyError) as err:
-            raise UserError(f"--trained-agent {path} does not fit task {run['task']!r}: {err}") from None
+                raise UserError(
+                    f"--trained-agent {path} does not fit task {run['task']!r}: its agents {spec.to_dict()} are not "
+                    "the task's"
+                )
+            # the hyperparameters given on the command line (-params, the noise flags) replace the saved ones, as
+            # rl_zoo3 applies its overrides; the rest, the networks included, is the file's. config.yml and run.yml
+            # then record what the model runs with.
+            given = {k: v for k, v in run.get("trained_agent_overrides", {}).items() if k not in RUN_KEYS}
+            model = cls.load(path, env=env, device=run["device"], **validate_hyperparams(given, "-params"))
+        except (ValueError, KeyError, TypeError) as err:
+            raise UserError(f"--trained-agent {path}: {err}") from None
+        except RuntimeError as err:  # a parameter that changes the networks (use_agent_models, net_arch, ...)
+            raise UserError(f"--trained-agent {path}: its networks cannot take these -params ({err})") from None
+        run["hyperparams"] = {**resolved_hyperparams(model, run["hyperparams"]), **_keep_run_keys(run)}
+        run["hyperparams"]["policy_kwargs"] = dict(model.policy_kwargs)  # the file's networks
+        return model
     try:
         return cls(policy, env, seed=run["seed"], device=run["device"], verbose=verbose, **hp)
     except (ValueError, TypeError) as err:
         raise UserError(f"hyperparameters for {run['algo']} on {run['task']}: {err}") from None
+
+
+def _keep_run_keys(run: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in run["hyperparams"].items() if k in ("n_timesteps", "n_envs", "env_wrapper")}
 
 
 def default_threads(algo: str) -> int:
@@ -330,6 +452,9 @@ def default_threads(algo: str) -> int:
 
 
 def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads must be >= 1, got {args.threads}")
+    check_device(args.device)
     if args.threads is not None:
         th.set_num_threads(args.threads)
     keep_freed_memory()
@@ -370,6 +495,14 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     state = None
     if found:
         step, buffer = found
+        if buffer is None:
+            print(
+                f"warning: no replay buffer of the checkpoint at {step:,} env steps is left in {run_dir} (deleted?): "
+                "resuming from its model with an EMPTY replay buffer, in new episodes. Updates go on at once, "
+                "sampling only from the transitions collected from here on (as SB3's load without "
+                "load_replay_buffer), so the run no longer computes what an uninterrupted one would.",
+                file=sys.stderr,
+            )
         model, state = ckpt.load_checkpoint(ALGOS[algo], run_dir, step, buffer, env, run["device"])
         run["device_used"] = str(model.device)
         save_run_file(run)
@@ -395,7 +528,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     if args.verbose >= 1:  # the console: one table per --log-interval env steps; TensorBoard gets everything
         logger.output_formats.append(table)
     model.set_logger(logger)
-    callbacks: list[BaseCallback] = []
+    callbacks: list[BaseCallback] = [RunFolderGuard(run_dir)]
     eval_cb = None
     if eval_env is not None:
         eval_cb = EnvStepEvalCallback(
@@ -440,10 +573,12 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
 
     def checkpoint(exact: bool) -> int:
         extra = {"eval": eval_cb.get_state() if eval_cb is not None else None, "monitor_csv_bytes": csv_cb.size()}
-        return ckpt.save_checkpoint(model, run_dir, extra, exact=exact)
+        return ckpt.save_checkpoint(model, run_dir, extra, exact=exact, keep_buffers=run.get("keep_buffers", 2))
 
     save_freq = run["save_freq"]
     start = time.time()
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         while model.num_timesteps < total:
             target = total
@@ -453,15 +588,20 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
             model.learn(target - model.num_timesteps, callback=callbacks, reset_num_timesteps=False, log_interval=4)
             if save_freq > 0 and model.num_timesteps < total:
                 checkpoint(exact=True)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
+        if in_main_thread:  # a second SIGTERM during the checkpoint would cut it short
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         step = checkpoint(exact=False)
+        what = "Terminated (SIGTERM)" if isinstance(err, Terminated) else "Interrupted"
         print(
-            f"\nInterrupted: checkpoint at {step:,} env steps written. Continue with:\n"
+            f"\n{what}: checkpoint at {step:,} env steps written. Continue with:\n"
             f"  python -m sb3_marl.zoo --resume {run_dir}",
             file=sys.stderr,
         )
-        return 130
+        return 128 + err.signum if isinstance(err, Terminated) else 130
     finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_handler)
         csv_cb.close()
         if progress is not None:
             progress.close()
@@ -469,7 +609,10 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
     atomic_model_save(model, os.path.join(run_dir, f"{task}.zip"))
+    if not run.get("save_replay_buffer"):
+        ckpt.remove_buffers(run_dir)
     run["finished"] = True
+    run["n_updates"] = int(model._n_updates)  # what a sweep's report checks: a run that never trained says so
     save_run_file(run)
     wall = time.time() - start
     if args.verbose >= 0:
@@ -492,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return train(args, parser, argv)
-    except (UserError, ConfigError) as err:
+    except (UserError, ConfigError, ckpt.CheckpointWriteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 
