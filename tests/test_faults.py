@@ -108,6 +108,7 @@ def test_keep_buffers_and_a_finished_run_deletes_them(tmp_path):
     assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--run-name", "default") == 0
     run = tmp_path / "logs" / "maddpg" / "default"
     assert not glob.glob(str(run / "replay_buffer*")) and (run / "rl_model_800_steps.zip").exists()
+    assert not glob.glob(str(run / "*.state.pkl"))  # what only a resume reads goes with the buffers
     assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--run-name", "kept", "--save-replay-buffer") == 0
     run = tmp_path / "logs" / "maddpg" / "kept"
     assert sorted(os.path.basename(p) for p in glob.glob(str(run / "replay_buffer*"))) == [

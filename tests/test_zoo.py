@@ -544,6 +544,7 @@ def test_env_wrapper_from_yaml_frame_stacks_on_the_mpe2_backend_and_resumes(tmp_
         "  env_wrapper:\n    - supersuit.frame_stack_v1: {stack_size: 3}\n"
     )
     args = ["--task", "spread", "--algo", "maddpg", "-conf", str(conf), "-n", "600", "--eval-freq", "300"]
+    args += ["--save-replay-buffer"]  # resumed below, as if it had been interrupted
     assert zoo(tmp_path, *args, "--eval-episodes", "2", "--save-freq", "300", "--run-name", "stacked", "-v", "1") == 0
     assert "Env: mpe2 backend (the batched backend cannot apply env_wrapper)" in capsys.readouterr().out
     run_dir = tmp_path / "logs" / "maddpg" / "stacked"

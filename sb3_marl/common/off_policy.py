@@ -371,10 +371,10 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         """
         # TensorBoard runs are named after the algorithm (MADDPG_1, RecMADDPG_1), as SB3's are.
         tb_log_name = tb_log_name or type(self).__name__
-        end = total_timesteps if reset_num_timesteps else self.num_timesteps + total_timesteps
-        if end <= self.learning_starts and self._n_updates == 0:
+        # a fresh learn() that ends before the first update (the zoo's chunks continue a run: it checks the whole)
+        if reset_num_timesteps and total_timesteps <= self.learning_starts:
             warnings.warn(
-                f"{type(self).__name__}.learn({total_timesteps:,}) ends at {end:,} env steps, at or before "
+                f"{type(self).__name__}.learn({total_timesteps:,}) ends at {total_timesteps:,} env steps, at or before "
                 f"learning_starts = {self.learning_starts:,} (the first update): no update will be made; set "
                 "learning_starts lower or learn longer",
                 stacklevel=2,

@@ -4,7 +4,8 @@ A checkpoint at env step K is ``rl_model_K_steps.zip`` (parameters, optimizers, 
 ``rl_model_K_steps.state.pkl`` (RNG states, the envs' and Monitors' states, the callbacks' state) and the
 replay buffer. At most two buffers are kept (``keep_buffers``): ``replay_buffer.pkl`` of the newest checkpoint and
 ``replay_buffer.prev.pkl`` of the one before; a buffer pickles only the rows written so far, so its size grows with
-the run up to the buffer's capacity (docs/zoo.md has the figures), and a finished run deletes them. Every file is
+the run up to the buffer's capacity (docs/zoo.md has the figures), and a finished run deletes them with the
+state files (what only a resume reads). Every file is
 written to a temporary name and renamed, the buffer last: the buffer names its own step, and the model and state
 files of that step are complete when the buffer is, so a crash at any moment leaves a consistent checkpoint; a
 failed write (a full disk) removes its temporary file and keeps the checkpoint before it. On resume every file is
@@ -129,10 +130,12 @@ def save_checkpoint(
     return step
 
 
-def remove_buffers(run_dir: str) -> None:
-    """Delete the checkpoints' replay buffers (a finished run keeps its models, as rl_zoo3 keeps no buffer)."""
-    for name in (BUFFER_FILE, PREV_BUFFER_FILE):
-        path = os.path.join(run_dir, name)
+def remove_resume_files(run_dir: str) -> None:
+    """Delete what only a resume reads: the replay buffers and the checkpoints' state files (a finished run keeps
+    its models, as rl_zoo3 keeps no buffer). The state files hold the evaluations so far and grow with the run."""
+    paths = [os.path.join(run_dir, name) for name in (BUFFER_FILE, PREV_BUFFER_FILE)]
+    paths += glob.glob(os.path.join(run_dir, "rl_model_*_steps.state.pkl"))
+    for path in paths:
         if os.path.exists(path):
             os.remove(path)
 

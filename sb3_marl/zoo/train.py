@@ -162,8 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--save-replay-buffer",
         action="store_true",
-        help="keep the checkpoints' replay buffers when the run finishes (rl_zoo3's flag; by default a finished run "
-        "deletes them and keeps its models)",
+        help="keep the checkpoints' replay buffers (and state files) when the run finishes (rl_zoo3's flag; by "
+        "default a finished run deletes what only a resume reads and keeps its models)",
     )
     parser.add_argument(
         "--backend",
@@ -610,7 +610,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         table.finish(model.num_timesteps)
     atomic_model_save(model, os.path.join(run_dir, f"{task}.zip"))
     if not run.get("save_replay_buffer"):
-        ckpt.remove_buffers(run_dir)
+        ckpt.remove_resume_files(run_dir)
     run["finished"] = True
     run["n_updates"] = int(model._n_updates)  # what a sweep's report checks: a run that never trained says so
     save_run_file(run)

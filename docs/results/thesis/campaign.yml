@@ -13,3 +13,7 @@ groups:
   # 4. as compute allows
   - {tasks: [speaker_listener], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_act_tau: [11], skip_no_noise: true}
   - {tasks: [reference], algos: [maddpg, rec_maddpg], seeds: [0, 1, 2], other_obs_sigma: [0.6], skip_no_noise: true}
+  # 5. part 2 (issue 39): seeds 3-5 where three seeds agreed only in direction; MADDPG first (minutes a run)
+  - {tasks: [speaker_listener], algos: [maddpg], seeds: [3, 4, 5], other_obs_sigma: [0.6, 1.0], skip_no_noise: true}
+  - {tasks: [speaker_listener], algos: [rec_maddpg], seeds: [3, 4, 5], other_obs_sigma: [0.6, 1.0], skip_no_noise: true}
+  - {tasks: [reference], algos: [maddpg, rec_maddpg], seeds: [3, 4, 5], other_act_tau: [5], skip_no_noise: true}
