@@ -2,7 +2,7 @@
 
 python examples/step_parallel_env.py
 python examples/step_parallel_env.py --timesteps 3000 --gif speaker_listener.gif
-python examples/step_parallel_env.py --load maddpg_speaker_listener.zip   # a model saved by train_speaker_listener.py
+python examples/step_parallel_env.py --load maddpg_speaker_listener.zip   # a model saved by model.save(...)
 
 The model takes the Dict observation (one entry per agent, in ``possible_agents`` order) and returns one flat
 joint action; ``MultiAgentEnv.to_env_actions`` turns it into the ``{agent: action}`` dict the ParallelEnv takes

@@ -615,3 +615,25 @@ def test_torch_threads_default_by_algorithm(tmp_path, monkeypatch, capsys, algo,
     args = ["--task", "speaker_listener", "--algo", algo, "-n", "64", "--n-envs", "2", "--eval-freq", "0"]
     assert zoo(tmp_path, *args, *(["--threads", threads] if threads else [])) == 0
     assert calls == [expected]
+
+
+def test_env_is_rl_zoo3s_name_for_task(tmp_path):
+    assert zoo(tmp_path, "--env", "speaker_listener", "--algo", "maddpg", "-n", "64", "--eval-freq", "0") == 0
+    assert (tmp_path / "logs" / "maddpg" / "speaker_listener_1" / "speaker_listener.zip").exists()
+
+
+def test_the_progress_bar_ends_at_the_env_steps_asked_for(monkeypatch):
+    from sb3_marl.common.off_policy import EnvStepProgressBar
+
+    seen = []
+    end = EnvStepProgressBar._on_training_end
+
+    def record(self):
+        seen.append((self.pbar.n, self.pbar.total, self.model.num_timesteps))
+        end(self)
+
+    monkeypatch.setattr(EnvStepProgressBar, "_on_training_end", record)
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=32, learning_starts=100, batch_size=32)
+    model.learn(3000, progress_bar=True)
+    ((n, total, steps),) = seen
+    assert steps == 3008 and n == total == 3000  # 94 vector steps of 32: the bar stops at 3,000

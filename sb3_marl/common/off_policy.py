@@ -19,6 +19,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -88,6 +89,15 @@ def check_saved_algorithm(cls: type, policy_class: Any, path: Any) -> None:
             f"{path} holds a {owner} model (policy {policy_class.__name__}), not a {cls.__name__} one: "
             f"load it with {owner}.load"
         )
+
+
+class EnvStepProgressBar(ProgressBarCallback):
+    """SB3's progress bar, ending at the env steps asked for: the last vector step may pass them (n_envs at a time),
+    the bar does not (SB3's shows 3,008/3,000 for learn(3000) on 32 copies)."""
+
+    def _on_step(self) -> bool:
+        self.pbar.update(min(self.training_env.num_envs, self.pbar.total - self.pbar.n))
+        return True
 
 
 def _env_attr(env: VecEnv, name: str) -> Any:
@@ -236,6 +246,17 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         raise ValueError(
             f"unsupported env {env!r}: give a task name, a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv of them"
         )
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's, with its progress bar capped at the env steps asked for (:class:`EnvStepProgressBar`)."""
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, EnvStepProgressBar()])
+        callback.init_callback(self)
+        return callback
 
     def _thesis_code_tasks(self) -> bool:
         """Whether a task name given as env becomes the thesis code's version of a thesis task (MADDPG: under

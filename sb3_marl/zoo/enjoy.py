@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m sb3_marl.zoo.enjoy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--algo", default="rec_maddpg", choices=ALGO_NAMES, help="its runs' folder in --log-folder")
-    parser.add_argument("--task", default=None)
+    parser.add_argument("--task", "--env", dest="task", default=None, help="the task (--env: rl_zoo3's name)")
     parser.add_argument("-f", "--log-folder", default="logs")
     parser.add_argument("--exp-id", type=int, default=0, help="run number N of <task>_<N> (0: the latest)")
     parser.add_argument("--folder", default=None, help="a run folder, instead of --algo/--task/--exp-id")

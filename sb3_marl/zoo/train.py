@@ -115,7 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_marl.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--task", help="a thesis task (speaker_listener, reference, spread) or an mpe2 module name")
+    parser.add_argument(
+        "--task",
+        "--env",
+        dest="task",
+        help="a thesis task (speaker_listener, reference, spread) or an mpe2 module name (--env: rl_zoo3's name)",
+    )
     parser.add_argument(
         "--algo",
         default="rec_maddpg",
