@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 
 import numpy as np
 import torch as th
@@ -18,7 +17,7 @@ import yaml
 from sb3_marl.envs import MultiAgentEnv, known_tasks, make_parallel_env, unknown_task_message
 from sb3_marl.envs.wrappers import parallel_env_wrapper
 from sb3_marl.zoo.config import ALGO_NAMES, ALGOS
-from sb3_marl.zoo.train import RUN_FILE, UserError
+from sb3_marl.zoo.train import RUN_FILE, UserError, check_can_write_in
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -95,11 +94,7 @@ def enjoy(args: argparse.Namespace) -> int:
         folder = os.path.dirname(os.path.abspath(args.gif))
         if not os.path.isdir(folder):
             raise UserError(f"--gif {args.gif}: the folder {folder} does not exist")
-        try:
-            with tempfile.TemporaryFile(dir=folder):
-                pass
-        except OSError as err:
-            raise UserError(f"--gif {args.gif}: cannot write in {folder} ({err.strerror or err})") from None
+        check_can_write_in(folder, f"--gif {args.gif}")
     run_dir = find_run(args)
     with open(os.path.join(run_dir, RUN_FILE)) as f:
         run = yaml.safe_load(f)

@@ -95,11 +95,16 @@ def check_writable_folder(path: str, flag: str) -> None:
         existing = os.path.dirname(existing)
     if not os.path.isdir(existing):
         raise UserError(f"{flag} {path}: {existing} is a file, not a folder")
+    check_can_write_in(existing, f"{flag} {path}")
+
+
+def check_can_write_in(folder: str, what: str) -> None:
+    """A temporary file in ``folder``, removed at once; a UserError starting with ``what`` when it cannot be."""
     try:
-        with tempfile.TemporaryFile(dir=existing):
+        with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as err:
-        raise UserError(f"{flag} {path}: cannot write in {existing} ({err.strerror or err})") from None
+        raise UserError(f"{what}: cannot write in {folder} ({err.strerror or err})") from None
 
 
 def check_device(device: str | None) -> None:
