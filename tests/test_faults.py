@@ -393,6 +393,28 @@ def test_runs_started_together_into_one_folder_get_their_own(tmp_path):
     ]
 
 
+def test_a_run_whose_folder_was_taken_meanwhile_claims_the_next_and_writes_only_there(tmp_path, monkeypatch):
+    """Two runs resolved to the same ``<task>_<N>`` (started together): the second to claim it takes ``N + 1``, for
+    its run folder and its TensorBoard folder, and writes nothing into the first's."""
+    real = train.resolve_run
+
+    def resolve_then_lose_the_race(args, parser):
+        run = real(args, parser)
+        os.makedirs(run["run_dir"])  # another run claims this folder after we chose it
+        (tmp_path / "marker").write_text(run["run_dir"])
+        return run
+
+    monkeypatch.setattr(train, "resolve_run", resolve_then_lose_the_race)
+    args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "200", "--eval-freq", "100", "--eval-episodes", "2"]
+    assert zoo(tmp_path, *args) == 0
+    taken = tmp_path / "logs" / "maddpg" / "speaker_listener_1"
+    assert os.listdir(taken) == []  # the other run's folder is left alone
+    ours = tmp_path / "logs" / "maddpg" / "speaker_listener_2"
+    assert (ours / "speaker_listener.zip").exists() and (ours / "evaluations.npz").exists()
+    record = yaml.safe_load(open(ours / "run.yml"))
+    assert record["tensorboard_dir"].endswith("MADDPG_2") and record["finished"]
+
+
 # -- 12. API checks; a run folder deleted mid-run ------------------------------------------------------------------
 def test_api_checks_are_clear():
     with pytest.raises(ValueError, match=r"net_arch must be a list of positive layer widths.*\[64, -1\]"):

@@ -523,6 +523,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         run["device_used"] = str(model.device)  # what "auto" (or a missing GPU) resolved to
         if not resuming:
             write_run_files(run, args, argv, resolved_hyperparams(model, run["hyperparams"]))
+            run_dir = run["run_dir"]  # the folder it claimed (the next <task>_<N> if another run took this one)
         save_run_file(run)
     total = int(run.get("total_timesteps", total))
     if model.learning_starts >= total and args.verbose >= 0:
