@@ -4,10 +4,9 @@ python examples/step_parallel_env.py
 python examples/step_parallel_env.py --timesteps 3000 --gif speaker_listener.gif
 python examples/step_parallel_env.py --load maddpg_speaker_listener.zip   # a model saved by model.save(...)
 
-The model takes the Dict observation (one entry per agent, in ``possible_agents`` order) and returns one flat
-joint action; ``MultiAgentEnv.to_env_actions`` turns it into the ``{agent: action}`` dict the ParallelEnv takes
-(``model.agent_spec.split_joint_action`` gives the same soft vectors for MPE agents). Without ``--load`` a tiny
-model is trained first (it barely learns: this shows the plumbing, not a good policy).
+``model.predict_env_actions(observations, parallel_env)`` takes the ParallelEnv's ``{agent: observation}`` dict and
+returns the ``{agent: action}`` dict its ``step`` takes (``model.predict`` gives the flat joint action instead).
+Without ``--load`` a tiny model is trained first (it barely learns: this shows the plumbing, not a good policy).
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -77,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     # Create the env to render only now: closing any mpe2 env (as training does) calls pygame.quit(), which
     # breaks the fonts of mpe2 envs created before it.
     parallel_env = make_parallel_env(args.task, render_mode="rgb_array" if args.gif else None)
-    adapter = MultiAgentEnv(parallel_env)  # only for its conversions; we step parallel_env ourselves
+    adapter = MultiAgentEnv(parallel_env)  # only for its agent spec; we step parallel_env ourselves
     try:
         check_same_spec(model.agent_spec, adapter.agent_spec, what=f"task {args.task}")
     except ValueError as err:
@@ -90,9 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     infos: dict[str, dict[str, Any]] = {}
     step = 0
     while parallel_env.agents:
-        obs = OrderedDict((name, np.asarray(observations[name], dtype=np.float32)) for name in names)
-        joint_action, _ = model.predict(obs, deterministic=True)
-        actions = adapter.to_env_actions(joint_action)  # {agent: soft action vector}
+        actions, _ = model.predict_env_actions(observations, parallel_env, deterministic=True)  # {agent: action}
         observations, rewards, terminations, truncations, infos = parallel_env.step(actions)
         step += 1
         for name in names:

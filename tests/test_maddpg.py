@@ -752,3 +752,38 @@ def test_a_round_of_agent_model_batches_drawn_at_once_equals_one_draw_per_step()
             assert getattr(a, name).is_contiguous()
     assert not th.equal(at_once[0].obs, at_once[1].obs)  # five different batches
     assert buffer.rng.integers(1 << 30) == twin.rng.integers(1 << 30)  # and the same draws consumed
+
+
+def test_predict_env_actions_gives_what_parallel_env_step_takes():
+    """One call from a ParallelEnv's observation dict to its action dict: the Box agent's value and the Discrete
+    agent's index of the joint action predict gives (deterministic: the index of the largest probability)."""
+    parallel_env = MixedSpacesEnv()
+    model = small_model(DummyVecEnv([lambda: MultiAgentEnv(MixedSpacesEnv())]), use_agent_models=False)
+    model.learn(300)
+    obs, _ = parallel_env.reset()
+    for _ in range(5):
+        actions, state = model.predict_env_actions(obs, parallel_env, deterministic=True)
+        joint, _ = model.predict({name: np.asarray(o)[None] for name, o in obs.items()}, deterministic=True)
+        assert state is None and set(actions) == {"pusher", "picker"}
+        assert isinstance(actions["picker"], int) and actions["picker"] == int(np.argmax(joint[0, 1:]))
+        np.testing.assert_allclose(actions["pusher"], np.clip(joint[0, :1], -2.0, 2.0))
+        obs, *_ = parallel_env.step(actions)  # the env's own checks accept them
+        if not parallel_env.agents:
+            break
+    sampled = {model.predict_env_actions(obs or parallel_env.reset()[0], parallel_env)[0]["picker"] for _ in range(40)}
+    assert sampled <= {0, 1, 2} and len(sampled) > 1  # sampled actions vary
+
+
+def test_predict_env_actions_carries_the_recurrent_state():
+    from sb3_marl import RecMADDPG
+    from sb3_marl.envs import make_parallel_env
+
+    parallel_env = make_parallel_env("speaker_listener")
+    model = RecMADDPG("MlpLstm", "speaker_listener", n_envs=2, policy_kwargs=dict(recurrent_actor=True))
+    obs, _ = parallel_env.reset(seed=0)
+    actions, state = model.predict_env_actions(obs, parallel_env, episode_start=np.array([True]), deterministic=True)
+    assert state is not None and actions["listener_0"].shape == (5,) and actions["speaker_0"].shape == (3,)
+    obs2, *_ = parallel_env.step(actions)
+    again, state2 = model.predict_env_actions(obs2, parallel_env, state, np.array([False]), deterministic=True)
+    fresh, _ = model.predict_env_actions(obs2, parallel_env, None, np.array([True]), deterministic=True)
+    assert not np.allclose(again["listener_0"], fresh["listener_0"])  # the state it carried changes the action

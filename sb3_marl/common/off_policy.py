@@ -27,7 +27,7 @@ from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from sb3_marl.envs.adapter import MultiAgentEnv, get_agent_spec, get_max_episode_steps
+from sb3_marl.envs.adapter import MultiAgentEnv, env_actions, get_agent_spec, get_max_episode_steps
 from sb3_marl.envs.agents import AgentSpec
 from sb3_marl.envs.registry import THESIS_TASKS
 from sb3_marl.envs.vec_env import make_vec_env
@@ -335,6 +335,39 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             problems = [f"missing {missing}"] * bool(missing) + [f"unknown keys {extra}"] * bool(extra) + bad
             raise ValueError(f"predict expects the agents' observations {{{expected}}}: {'; '.join(problems)}")
         return super().predict(observation, state, episode_start, deterministic)
+
+    def predict_env_actions(
+        self,
+        observations: dict[str, np.ndarray],
+        env: ParallelEnv,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[dict[str, Any], tuple[np.ndarray, ...] | None]:
+        """:meth:`predict` for a PettingZoo ``ParallelEnv``: its ``{agent: observation}`` dict in, the
+        ``{agent: action}`` dict its ``step`` takes out (a Discrete agent's index, a MultiDiscrete agent's indices,
+        a Box agent's values, an MPE agent's soft vector), with the recurrent state where the policy has one::
+
+            obs, _ = parallel_env.reset()
+            actions, state = model.predict_env_actions(obs, parallel_env, deterministic=True)
+            obs, rewards, terminations, truncations, infos = parallel_env.step(actions)
+
+        :param observations: one observation per agent of ``env`` (the agents of the model)
+        :param env: the ParallelEnv (its action spaces say which form each agent's action takes)
+        :param state: the recurrent actors' state returned by the previous call (None for the first)
+        :param episode_start: ``[True]`` at the first step of an episode (recurrent actors)
+        :param deterministic: the policy's most likely actions instead of samples of its exploration distribution
+        """
+        joint, state = self.predict(
+            {name: np.asarray(observations[name], dtype=np.float32)[None] for name in self.agent_spec.names}
+            if all(name in observations for name in self.agent_spec.names)
+            else observations,
+            state,
+            episode_start,
+            deterministic,
+        )
+        spaces_by_agent = {name: env.action_space(name) for name in self.agent_spec.names}
+        return env_actions(self.agent_spec, spaces_by_agent, joint[0]), state
 
     # -- collecting ----------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):

@@ -84,26 +84,7 @@ class MultiAgentEnv(gym.Env):
 
         Soft vectors stay soft (float32); one-hot agents get the index (Discrete) or indices (MultiDiscrete).
         """
-        joint_action = np.asarray(joint_action, dtype=np.float32).reshape(-1)
-        if joint_action.shape[0] != self.agent_spec.joint_action_dim:
-            raise ValueError(
-                f"joint action has size {joint_action.shape[0]}, expected {self.agent_spec.joint_action_dim}"
-            )
-        actions: dict[str, Any] = {}
-        for name, sl, kind, split in zip(
-            self.agent_spec.names, self._slices, self.agent_spec.action_kinds, self.agent_spec.action_splits
-        ):
-            vector = joint_action[sl]
-            if kind == ONEHOT:
-                indices = onehot_indices(vector, split)
-                space = self._env_spaces[name]
-                actions[name] = int(indices[0]) if isinstance(space, spaces.Discrete) else indices
-            elif kind == BOX:
-                space = self._env_spaces[name]
-                actions[name] = np.clip(vector, space.low, space.high).astype(space.dtype)
-            else:
-                actions[name] = vector
-        return actions
+        return env_actions(self.agent_spec, self._env_spaces, joint_action)
 
     def from_env_actions(self, actions: dict[str, Any]) -> np.ndarray:
         """The flat joint action for ``{agent: action}`` (indices of one-hot agents become one-hot vectors)."""
@@ -237,6 +218,26 @@ def get_max_episode_steps(env: gym.Env | VecEnv) -> int | None:
     if isinstance(env, VecEnv):
         return env.get_attr("max_episode_steps", indices=[0])[0]
     return getattr(env.unwrapped, "max_episode_steps", None)
+
+
+def env_actions(spec: AgentSpec, action_spaces: dict[str, spaces.Space], joint_action: np.ndarray) -> dict[str, Any]:
+    """A flat joint action as the ``{agent: action}`` dict a ParallelEnv with these action spaces takes: soft vectors
+    stay soft (float32), one-hot agents get the index (Discrete) or indices (MultiDiscrete), Box agents their values
+    clipped to the bounds."""
+    joint_action = np.asarray(joint_action, dtype=np.float32).reshape(-1)
+    if joint_action.shape[0] != spec.joint_action_dim:
+        raise ValueError(f"joint action has size {joint_action.shape[0]}, expected {spec.joint_action_dim}")
+    actions: dict[str, Any] = {}
+    for name, sl, kind, split in zip(spec.names, spec.action_slices(), spec.action_kinds, spec.action_splits):
+        vector, space = joint_action[sl], action_spaces[name]
+        if kind == ONEHOT:
+            indices = onehot_indices(vector, split)
+            actions[name] = int(indices[0]) if isinstance(space, spaces.Discrete) else indices
+        elif kind == BOX:
+            actions[name] = np.clip(vector, space.low, space.high).astype(space.dtype)
+        else:
+            actions[name] = vector
+    return actions
 
 
 def get_agent_spec(env: gym.Env | VecEnv) -> AgentSpec:
