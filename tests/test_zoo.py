@@ -22,6 +22,7 @@ from sb3_marl.zoo.config import (
     ConfigError,
     default_config_file,
     parse_policy_kwargs,
+    schedule_of,
     task_hyperparams,
     validate_hyperparams,
 )
@@ -637,3 +638,44 @@ def test_the_progress_bar_ends_at_the_env_steps_asked_for(monkeypatch):
     model.learn(3000, progress_bar=True)
     ((n, total, steps),) = seen
     assert steps == 3008 and n == total == 3000  # 94 vector steps of 32: the bar stops at 3,000
+
+
+def test_lin_schedules_reach_the_actors_critics_and_agent_models(tmp_path):
+    """rl_zoo3's ``lin_X``: X times the progress remaining, for the actors' (SB3's learning_rate), the critics' and
+    the agent models' optimizers alike, recorded in config.yml as given."""
+    params = ["learning_rate:lin_0.001", "critic_learning_rate:lin_0.01", "model_learning_rate:lin_0.0001"]
+    args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "2000", "--eval-freq", "0", "--run-name", "lin"]
+    args += ["--n-envs", "8", "-params", "learning_starts:300", "batch_size:32", "model_gradient_steps:2", *params]
+    assert zoo(tmp_path, *args) == 0
+    run = tmp_path / "logs" / "maddpg" / "lin"
+    config = yaml.safe_load((run / "speaker_listener" / "config.yml").read_text())
+    assert (config["learning_rate"], config["critic_learning_rate"], config["model_learning_rate"]) == (
+        "lin_0.001",
+        "lin_0.01",
+        "lin_0.0001",
+    )
+    loaded = MADDPG.load(run / "speaker_listener.zip")
+    assert loaded.critic_lr_schedule(0.5) == pytest.approx(0.005)
+    assert loaded.model_lr_schedule(0.5) == pytest.approx(5e-5)
+    # the same schedules in the library: after learn, every optimizer is at X times the progress of the last update
+    model = MADDPG(
+        "MlpPolicy",
+        "speaker_listener",
+        n_envs=8,
+        learning_starts=300,
+        batch_size=32,
+        model_gradient_steps=2,
+        use_agent_models=True,
+        **{k: schedule_of(v) for k, v in (p.split(":") for p in params)},
+    )
+    model.learn(2050)  # the last update at 2,000 env steps: progress remaining 1 - 2000 / 2050
+    policy = model.policy
+    actor, critic, agent_model = (
+        opt.param_groups[0]["lr"] for opt in (policy.actor_optimizer, policy.critic_optimizer, policy.model_optimizer)
+    )
+    progress = actor / 0.001  # the progress remaining at the last update, by the actors' rate
+    assert 0.0 < progress < 0.2
+    assert progress == pytest.approx(1 - 2000 / 2050)
+    assert critic == pytest.approx(0.01 * progress, rel=1e-9)
+    assert agent_model == pytest.approx(1e-4 * progress, rel=1e-9)
+    assert zoo(tmp_path, "--task", "speaker_listener", "-n", "10", "-params", "learning_rate:lin_fast") == 2

@@ -22,8 +22,8 @@ import numpy as np
 import torch as th
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, TrainFreq, TrainFrequencyUnit
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.type_aliases import GymEnv, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.utils import get_schedule_fn, polyak_update
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples, episodes_for_transitions
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
@@ -43,7 +43,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param env: a task name (the zoo's VecEnv, see ``n_envs``), a PettingZoo ParallelEnv (one env copy), a
         :class:`~sb3_marl.envs.MultiAgentEnv` or a VecEnv of them
     :param learning_rate: actors' Adam learning rate
-    :param critic_learning_rate: critics' Adam learning rate
+    :param critic_learning_rate: critics' Adam learning rate (a number, or a schedule of the progress remaining)
     :param buffer_size: replay capacity in transitions
     :param learning_starts: env steps before the first update (default ``batch_size * 25``, openai/maddpg's rule)
     :param batch_size: transitions per update
@@ -58,7 +58,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param other_obs_sigma: std of the Gaussian on the other agents' observations (thesis §3.1)
     :param other_act_tau: Gumbel-Softmax temperature on the other agents' actions (``None``: exact)
     :param use_agent_models: learn models of the other agents' policies and use them in the targets (eq 2.28)
-    :param model_learning_rate: agent models' Adam learning rate
+    :param model_learning_rate: agent models' Adam learning rate (a number, or a schedule of the progress remaining)
     :param model_gradient_steps: agent-model steps before every update
     :param model_batch_size: agent-model batch size
     :param model_window: agent models train on the most recent ``model_window`` transitions
@@ -98,7 +98,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         policy: str | type[MADDPGPolicy],
         env: GymEnv | str | ParallelEnv | None,
         learning_rate: float = 1e-3,
-        critic_learning_rate: float = 1e-2,
+        critic_learning_rate: float | Schedule = 1e-2,
         buffer_size: int = 1_000_000,
         learning_starts: int | None = None,
         batch_size: int = 1024,
@@ -113,7 +113,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         other_obs_sigma: float = 0.0,
         other_act_tau: float | None = None,
         use_agent_models: bool = False,
-        model_learning_rate: float = 1e-4,
+        model_learning_rate: float | Schedule = 1e-4,
         model_gradient_steps: int = 20,
         model_batch_size: int = 64,
         model_window: int = 5000,
@@ -192,12 +192,23 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             self._setup_model()
 
     def _sync_optimizer_learning_rates(self) -> None:
-        for optimizer, lr in (
-            (self.policy.critic_optimizer, self.critic_learning_rate),
-            (self.policy.model_optimizer, self.model_learning_rate),
+        self._set_optimizer_learning_rates()
+
+    def _set_optimizer_learning_rates(self) -> None:
+        """The critics' and agent models' optimizers at their rates for the progress now (constants or schedules);
+        the actors' follows ``learning_rate`` through SB3's ``_update_learning_rate``."""
+        progress = self._current_progress_remaining
+        for name, optimizer, schedule in (
+            ("critic_learning_rate", self.policy.critic_optimizer, self.critic_lr_schedule),
+            ("model_learning_rate", self.policy.model_optimizer, self.model_lr_schedule),
         ):
-            for group in optimizer.param_groups if optimizer is not None else []:
+            if optimizer is None:
+                continue
+            lr = schedule(progress)
+            for group in optimizer.param_groups:
                 group["lr"] = lr
+            if callable(getattr(self, name)) and getattr(self, "_logger", None) is not None:
+                self.logger.record(f"train/{name}", lr)
 
     def _thesis_code_tasks(self) -> bool:
         # the thesis code's semantics include its tasks: a task name given as env is built as the code's fork has it
@@ -211,6 +222,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         policy.set_training_mode(True)
         # Only the actors follow learning_rate (which may be a schedule); critics and models keep their own.
         self._update_learning_rate([policy.actor_optimizer])
+        self._set_optimizer_learning_rates()
         per_round: list[th.Tensor] = []  # each round's statistics, moved to the host once at the end (one sync)
         for _ in range(gradient_steps):
             if self.use_agent_models:
@@ -404,6 +416,9 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             keep_freed_memory()
         self._compile_fallback: str | None = None
         self._setup_lr_schedule()
+        # the critics' and agent models' rates may be schedules too (functions of the progress remaining, as SB3's)
+        self.critic_lr_schedule = get_schedule_fn(self.critic_learning_rate)
+        self.model_lr_schedule = get_schedule_fn(self.model_learning_rate)
         self.set_random_seed(self.seed)
         self.observation_model = OtherAgentsObservationModel(
             self.agent_spec,
@@ -416,8 +431,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         kwargs = dict(self.policy_kwargs)
         kwargs.update(
             agent_spec=self.agent_spec,
-            critic_lr=self.critic_learning_rate,
-            model_lr=self.model_learning_rate,
+            critic_lr=self.critic_lr_schedule(1.0),
+            model_lr=self.model_lr_schedule(1.0),
             critic_inputs=self.critic_inputs,
             use_agent_models=self.use_agent_models,
             gumbel_temperature=self.gumbel_temperature,
@@ -431,6 +446,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
                 self._run_eagerly("only the closed-form step (every action a simplex, ReLU networks) compiles")
             elif (reason := adam_options_unsupported(self.policy.model_optimizer)) is not None:
                 self._run_eagerly(reason)
+            elif callable(self.model_learning_rate):
+                self._run_eagerly("the agent models' learning rate is a schedule (the compiled step takes a constant)")
         self.train_freq = TrainFreq(
             int(self.train_freq if isinstance(self.train_freq, int) else self.train_freq.frequency),
             TrainFrequencyUnit.STEP,

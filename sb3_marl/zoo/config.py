@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import inspect
 import os
+import re
 from typing import Any
 
 import yaml
@@ -118,6 +119,25 @@ def constructor_types() -> dict[str, tuple[type, ...]]:
     return types
 
 
+#: hyperparameters that take rl_zoo3's schedule strings, ``lin_<initial value>`` (linear from it to 0)
+SCHEDULE_KEYS = ("learning_rate", "critic_learning_rate", "model_learning_rate")
+_SCHEDULE = re.compile(r"lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)")
+
+
+def is_schedule_string(value: Any) -> bool:
+    return isinstance(value, str) and _SCHEDULE.fullmatch(value) is not None
+
+
+def schedule_of(value: Any) -> Any:
+    """``lin_X`` as SB3's linear schedule from X to 0 over the run (rl_zoo3's ``linear_schedule``); other values
+    unchanged."""
+    if not is_schedule_string(value):
+        return value
+    from stable_baselines3.common.utils import LinearSchedule
+
+    return LinearSchedule(float(_SCHEDULE.fullmatch(value).group(1)), 0.0, 1.0)
+
+
 def _type_ok(value: Any, accepted: tuple[type, ...]) -> bool:
     if isinstance(value, bool) and bool not in accepted:
         return False  # YAML's true/false is not a number
@@ -183,8 +203,14 @@ def validate_hyperparams(params: dict[str, Any], where: str) -> dict[str, Any]:
                 parallel_env_wrapper(value)  # imports every wrapper: a bad name fails before anything is written
             except ValueError as err:
                 raise ConfigError(f"{where}: {err}") from None
+        if key in SCHEDULE_KEYS and is_schedule_string(value):
+            out[key] = value  # turned into the schedule when the model is built; recorded as given
+            continue
         if not _type_ok(value, types[key]):
-            raise ConfigError(f"{where}: {key} must be {_type_names(types[key])}, got {value!r}")
+            accepted = _type_names(types[key])
+            if key in SCHEDULE_KEYS:
+                accepted += " or 'lin_<value>' (a linear schedule)"
+            raise ConfigError(f"{where}: {key} must be {accepted}, got {value!r}")
         if key in ("n_timesteps", "n_envs") and value < 1:
             raise ConfigError(f"{where}: {key} must be >= 1, got {value!r}")
         out[key] = value

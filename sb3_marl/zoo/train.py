@@ -37,13 +37,16 @@ from sb3_marl.zoo.config import (
     ALGO_NAMES,
     ALGOS,
     RUN_KEYS,
+    SCHEDULE_KEYS,
     ConfigError,
     algo_label,
     check_algo_hyperparams,
     constructor_types,
     default_config_file,
+    is_schedule_string,
     parse_key_values,
     resolve_algo,
+    schedule_of,
     task_hyperparams,
     validate_hyperparams,
 )
@@ -349,6 +352,8 @@ def resolved_hyperparams(model: Any, given: dict[str, Any]) -> dict[str, Any]:
     out = {k: v for k, v in given.items() if k in RUN_KEYS}
     for name in constructor_types():
         value = getattr(model, name, getattr(model, f"_{name}", given.get(name)))
+        if name in SCHEDULE_KEYS and is_schedule_string(given.get(name)):
+            value = given[name]  # the schedule as given (rl_zoo3 records lin_X)
         if isinstance(value, TrainFreq):
             value = int(value.frequency)
         elif isinstance(value, np.generic):
@@ -419,7 +424,7 @@ def env_backend_line(env: Any, requested: str, env_wrapper: Any) -> str:
 
 def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
     cls = ALGOS[run["algo"]]
-    hp = {k: v for k, v in run["hyperparams"].items() if k not in ("n_timesteps", "n_envs", "env_wrapper")}
+    hp = {k: schedule_of(v) for k, v in run["hyperparams"].items() if k not in ("n_timesteps", "n_envs", "env_wrapper")}
     policy = hp.pop("policy", next(iter(cls.policy_aliases)))
     if run.get("trained_agent"):
         path = run["trained_agent"]
@@ -437,7 +442,8 @@ def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
             # rl_zoo3 applies its overrides; the rest, the networks included, is the file's. config.yml and run.yml
             # then record what the model runs with.
             given = {k: v for k, v in run.get("trained_agent_overrides", {}).items() if k not in RUN_KEYS}
-            model = cls.load(path, env=env, device=run["device"], **validate_hyperparams(given, "-params"))
+            given = {k: schedule_of(v) for k, v in validate_hyperparams(given, "-params").items()}
+            model = cls.load(path, env=env, device=run["device"], **given)
         except (ValueError, KeyError, TypeError) as err:
             raise UserError(f"--trained-agent {path}: {err}") from None
         except RuntimeError as err:  # a parameter that changes the networks (use_agent_models, net_arch, ...)
