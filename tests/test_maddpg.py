@@ -6,6 +6,7 @@ import copy
 import glob
 import math
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -787,3 +788,25 @@ def test_predict_env_actions_carries_the_recurrent_state():
     again, state2 = model.predict_env_actions(obs2, parallel_env, state, np.array([False]), deterministic=True)
     fresh, _ = model.predict_env_actions(obs2, parallel_env, None, np.array([True]), deterministic=True)
     assert not np.allclose(again["listener_0"], fresh["listener_0"])  # the state it carried changes the action
+
+
+def test_logged_episode_count_is_every_finished_episode():
+    """32 copies finish their episodes together: the log counts all of them, not the log_interval-th at which SB3's
+    loop over the finished envs dumps (4 of 32)."""
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=32, learning_starts=10**6, seed=0)
+
+    class Capture(KVWriter):
+        rows: list = []
+
+        def write(self, key_values, key_excluded, step=0):
+            self.rows.append((key_values.get("time/episodes"), model._episode_num))
+
+    capture = Capture()
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model.learn(800, log_interval=4)
+    assert capture.rows and all(logged == counted for logged, counted in capture.rows)
+    assert max(logged for logged, _ in capture.rows) >= 32

@@ -384,9 +384,23 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             if info.get("agent_returns") is not None and (dones is None or dones[idx]):
                 self._agent_ep_returns.append(np.asarray(info["agent_returns"], dtype=np.float64))
 
+    def collect_rollouts(self, *args: Any, **kwargs: Any):
+        # SB3 dumps the logs inside its loop over the envs that finished, at every log_interval-th episode: with
+        # many copies finishing together it would show the count at the first of them (4 of 32). The dump is
+        # deferred to the end of the chunk, with every episode counted.
+        self._collecting, self._dump_pending = True, False
+        try:
+            return super().collect_rollouts(*args, **kwargs)
+        finally:
+            self._collecting = False
+            if self._dump_pending:
+                self.dump_logs()
+
     def dump_logs(self) -> None:
-        # SB3 dumps once per log_interval finished episodes, so several times in one vector step when many env
-        # copies finish together: once per vector step is enough (the values are the same)
+        if getattr(self, "_collecting", False):
+            self._dump_pending = True
+            return
+        # once per env step count is enough (a chunk that dumped needs no second dump at the same step)
         if getattr(self, "_last_dump_step", None) == self.num_timesteps:
             return
         self._last_dump_step = self.num_timesteps
