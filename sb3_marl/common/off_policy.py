@@ -290,12 +290,12 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             n_envs = int(data.get("n_envs") or cls.default_n_envs)
             env = cls._wrap_env(env, n_envs=n_envs, thesis_code=bool(data.get("thesis_code_compat", False)))
         model = super().load(path, env=env, **kwargs)
-        model._sync_optimizer_learning_rates()
+        model._set_optimizer_learning_rates()  # a loaded optimizer state brings the saved rate
         return model
 
-    def _sync_optimizer_learning_rates(self) -> None:
-        """After loading: optimizers whose learning rate is a constant hyperparameter take the model's value (a
-        loaded optimizer state brings the saved one). The actors' follows ``learning_rate`` at every update."""
+    def _set_optimizer_learning_rates(self) -> None:
+        """Optimizers whose rate is a hyperparameter of their own (MADDPG: the critics', the agent models') at its
+        value for the progress now; the actors' follows ``learning_rate`` at every update (SB3's)."""
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         buffer = load_from_pkl(path, self.verbose)

@@ -191,9 +191,6 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
-    def _sync_optimizer_learning_rates(self) -> None:
-        self._set_optimizer_learning_rates()
-
     def _set_optimizer_learning_rates(self) -> None:
         """The critics' and agent models' optimizers at their rates for the progress now (constants or schedules);
         the actors' follows ``learning_rate`` through SB3's ``_update_learning_rate``."""
