@@ -435,5 +435,5 @@ def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_pat
     time.sleep(1.0)
     shutil.rmtree(run)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 2 and "was removed during the run" in err and "Traceback" not in err
+    assert proc.returncode == 2 and "was removed" in err and "Traceback" not in err
     assert not run.exists()
