@@ -320,8 +320,11 @@ def verdict(
     if thesis_side == "any":
         higher = {"none": "neither higher", "rec_maddpg": "Rec-MADDPG higher", "maddpg": "MADDPG higher"}[ours]
         return f"agrees (levels; the thesis compares the two only under noise; here {higher})"
+    seeds = f"{row_maddpg['n_seeds']} and {row_rec['n_seeds']} seeds"
     if ours == thesis_side:
-        return "agrees" + ("" if significant or ours == "none" else " (direction; not significant with 3 seeds)")
+        if significant or ours == "none":
+            return "agrees"
+        return f"agrees (direction; not significant: p = {p:.3g} with {seeds})"
     return "differs"
 
 
