@@ -153,7 +153,9 @@ def test_campaign_sync_restore_status_and_report(tmp_path, monkeypatch):
     assert (kept / "evaluations.npz").exists() and (kept / "run.yml").exists()
     assert not (kept / "replay_buffer.pkl").exists()  # checkpoints and buffers stay out of the repository
     progress = (thesis_dir / "progress.md").read_text()
-    assert "6 of 42 runs finished" in progress and "| maddpg | speaker_listener_obs1_s0 | unfinished |" in progress
+    total = len(campaign.campaign_runs(logs))  # the grid's runs (docs/results/thesis/campaign.yml)
+    assert total >= 42 and f"6 of {total} runs finished" in progress
+    assert "| maddpg | speaker_listener_obs1_s0 | unfinished |" in progress
 
     fresh = str(tmp_path / "new_machine")  # a new machine: the committed runs come back as finished
     assert campaign.restore(fresh) == 6
