@@ -23,7 +23,7 @@ import torch as th
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule, TrainFreq, TrainFrequencyUnit
-from stable_baselines3.common.utils import get_schedule_fn, polyak_update
+from stable_baselines3.common.utils import FloatSchedule, polyak_update
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples, episodes_for_transitions
 from sb3_marl.common.observation_model import OtherAgentsObservationModel, validate_noise
@@ -414,8 +414,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         self._compile_fallback: str | None = None
         self._setup_lr_schedule()
         # the critics' and agent models' rates may be schedules too (functions of the progress remaining, as SB3's)
-        self.critic_lr_schedule = get_schedule_fn(self.critic_learning_rate)
-        self.model_lr_schedule = get_schedule_fn(self.model_learning_rate)
+        self.critic_lr_schedule = FloatSchedule(self.critic_learning_rate)
+        self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         self.set_random_seed(self.seed)
         self.observation_model = OtherAgentsObservationModel(
             self.agent_spec,
