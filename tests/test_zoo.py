@@ -679,3 +679,44 @@ def test_lin_schedules_reach_the_actors_critics_and_agent_models(tmp_path):
     assert critic == pytest.approx(0.01 * progress, rel=1e-9)
     assert agent_model == pytest.approx(1e-4 * progress, rel=1e-9)
     assert zoo(tmp_path, "--task", "speaker_listener", "-n", "10", "-params", "learning_rate:lin_fast") == 2
+
+
+def test_the_command_line_names_agree_with_the_registries():
+    from sb3_marl.envs import BACKENDS, MPE2_TASKS, THESIS_TASKS
+    from sb3_marl.zoo import cli
+    from sb3_marl.zoo.config import ALGOS, VARIANTS
+
+    assert cli.ALGO_NAMES == (*ALGOS, *VARIANTS)
+    assert cli.BACKENDS == BACKENDS and cli.THESIS_TASKS == THESIS_TASKS
+    assert cli.mpe2_module_names() == MPE2_TASKS  # read from mpe2's folder, without importing it
+
+
+@pytest.mark.parametrize(
+    "module, args, message",
+    [
+        ("sb3_marl.zoo", ["--task", "sperad"], "unknown task 'sperad'"),
+        ("sb3_marl.zoo", ["--task", "spread", "--n-envs", "0"], "--n-envs must be >= 1, got 0"),
+        ("sb3_marl.zoo", ["--task", "spread", "-params", "lr=3"], "-params expects key:value items, got 'lr=3'"),
+        ("sb3_marl.zoo", ["--task", "spread", "-optimize", "--n-jobs", "0"], "--n-jobs must be >= 1, got 0"),
+        ("sb3_marl.zoo.enjoy", ["--task", "sperad"], "unknown task 'sperad'"),
+        ("sb3_marl.zoo.enjoy", ["--task", "spread", "-n", "0"], "--n-episodes must be >= 1, got 0"),
+        ("sb3_marl.zoo.sweep", ["--tasks", "sperad"], "unknown task 'sperad'"),
+        ("sb3_marl.zoo.report", ["/nonexistent/sweep"], ""),
+    ],
+)
+def test_a_mistake_is_answered_before_torch_and_the_tasks_are_imported(module, args, message):
+    """Every zoo command checks its arguments before the heavy imports (torch, SB3, mpe2): a mistake costs no
+    import of them."""
+    code = (
+        "import runpy, sys\n"
+        f"sys.argv = [{module!r}, *{args!r}]\n"
+        "try:\n"
+        f"    runpy.run_module({module!r}, run_name='__main__')\n"
+        "except SystemExit as e:\n"
+        "    code = e.code\n"
+        "heavy = sorted(m for m in ('torch', 'stable_baselines3', 'mpe2') if m in sys.modules)\n"
+        "print('HEAVY', heavy, 'CODE', code)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "HEAVY [] CODE 2" in proc.stdout, proc.stdout + proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr

@@ -1,9 +1,15 @@
-"""Task registry: the thesis tasks and every mpe2 environment by its module name."""
+"""Task registry: the thesis tasks, every mpe2 environment by its module name, and researchers' own tasks.
+
+Own tasks are PettingZoo ``ParallelEnv`` factories, reached by the name they were registered under
+(:func:`register_task`, e.g. in a module that ``--gym-packages`` imports) or by an entry point
+``"package.module:function"`` (gymnasium's ``"module:Env"`` form), which is imported when it is first built.
+"""
 
 from __future__ import annotations
 
 import importlib
 import inspect
+from collections.abc import Callable
 from typing import Any
 
 import mpe2
@@ -40,8 +46,57 @@ def mpe2_task(stem: str) -> str:
     return names[-1]
 
 
+#: tasks registered by :func:`register_task`: name -> ParallelEnv factory
+_REGISTERED: dict[str, Callable[..., ParallelEnv]] = {}
+
+
+def register_task(name: str, factory: Callable[..., ParallelEnv]) -> None:
+    """Make an own task known by name, to :func:`make_parallel_env`, ``make_vec_env``, the algorithms' ``env``
+    argument and the zoo (``--task name``, with ``--gym-packages`` naming the module that registers it).
+
+    :param name: the task's name (not a thesis task's or an mpe2 module's; no ``/`` or ``:``)
+    :param factory: a function of the task's keyword arguments (``--env-kwargs``) returning a new PettingZoo
+        ``ParallelEnv``; Rec-MADDPG needs the env to say its episode length (``max_cycles`` or
+        ``max_episode_steps``)
+    """
+    if not isinstance(name, str) or not name or "/" in name or ":" in name:
+        raise ValueError(f"a task name must be a non-empty string without '/' or ':', got {name!r}")
+    if name in THESIS_TASKS or name in MPE2_TASKS:
+        raise ValueError(f"task {name!r} is a built-in task; register an own task under another name")
+    if not callable(factory):
+        raise TypeError(f"the factory of task {name!r} must be callable, got {type(factory).__name__}")
+    _REGISTERED[name] = factory
+
+
+def is_entry_point(task: str) -> bool:
+    """``"package.module:function"``: an own task given by where its factory lives."""
+    module, sep, attr = task.partition(":")
+    return bool(sep) and all(part.isidentifier() for part in module.split(".")) and attr.isidentifier()
+
+
+def task_factory(task: str) -> Callable[..., ParallelEnv] | None:
+    """The factory of an own task (registered, or an importable entry point); None for a built-in task. An entry
+    point that cannot be imported is a ValueError naming it."""
+    if task in _REGISTERED:
+        return _REGISTERED[task]
+    if not is_entry_point(task):
+        return None
+    module_name, _, attr = task.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ValueError(f"task {task!r}: cannot import module {module_name!r} ({err})") from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ValueError(f"task {task!r}: module {module_name!r} has no function {attr!r}")
+    return factory
+
+
 def unknown_task_message(task: str) -> str:
-    message = f"unknown task {task!r}; known tasks: {', '.join(known_tasks())}"
+    message = (
+        f"unknown task {task!r}; known tasks: {', '.join(known_tasks())}, or an own task: a name registered "
+        "with sb3_marl.envs.register_task (--gym-packages imports the module that does) or 'package.module:function'"
+    )
     renamed = MPE2_RENAMED.get(task) or {new: old for old, new in MPE2_RENAMED.items()}.get(task)
     if renamed in MPE2_TASKS:
         message = (
@@ -55,7 +110,13 @@ _THESIS_KWARGS = ("max_cycles", "render_mode", "dynamic_rescaling", "thesis_code
 
 
 def known_tasks() -> tuple[str, ...]:
-    return THESIS_TASKS + MPE2_TASKS
+    """The tasks known by name: the thesis's, mpe2's and the registered ones (entry points are not listed)."""
+    return THESIS_TASKS + MPE2_TASKS + tuple(_REGISTERED)
+
+
+def is_known_task(task: str) -> bool:
+    """A task name :func:`make_parallel_env` takes: a known one or an entry point (not imported here)."""
+    return isinstance(task, str) and (task in known_tasks() or is_entry_point(task))
 
 
 def _check_kwargs(task: str, kwargs: dict[str, Any], accepted: tuple[str, ...]) -> None:
@@ -73,14 +134,18 @@ def _check_kwargs(task: str, kwargs: dict[str, Any], accepted: tuple[str, ...]) 
 def make_parallel_env(task: str, **kwargs: Any) -> ParallelEnv:
     """Create a task as a PettingZoo ``ParallelEnv`` with continuous (soft) actions.
 
-    :param task: a thesis task (``speaker_listener``, ``reference``, ``spread``) or an mpe2 module name
-        (e.g. ``simple_spread_v3`` on mpe2 1.1, ``simple_spread_v4`` on 1.2; :data:`MPE2_TASKS`)
+    :param task: a thesis task (``speaker_listener``, ``reference``, ``spread``), an mpe2 module name
+        (e.g. ``simple_spread_v3`` on mpe2 1.1, ``simple_spread_v4`` on 1.2; :data:`MPE2_TASKS`), an own task
+        registered with :func:`register_task`, or an own task's entry point ``"package.module:function"``
     :param kwargs: passed to the environment (``max_cycles``, ``render_mode``, ``N`` where mpe2 has it, ...;
         the thesis tasks take ``thesis_code=True`` for the thesis code's version of the task, docs/deviations.md)
     :return: the environment
     """
     if not isinstance(task, str):
         raise TypeError(f"task must be a string, got {type(task).__name__}")
+    factory = task_factory(task)
+    if factory is not None:
+        return _build_own_task(task, factory, kwargs)
     if task in THESIS_SCENARIOS:
         _check_kwargs(task, kwargs, _THESIS_KWARGS)
         return ParticleTaskEnv(task, **kwargs)
@@ -96,3 +161,16 @@ def make_parallel_env(task: str, **kwargs: Any) -> ParallelEnv:
         _check_kwargs(task, kwargs, tuple(p for p in accepted if p != "continuous_actions"))
         return module.parallel_env(continuous_actions=True, **kwargs)
     raise ValueError(unknown_task_message(task))
+
+
+def _build_own_task(task: str, factory: Callable[..., ParallelEnv], kwargs: dict[str, Any]) -> ParallelEnv:
+    try:
+        inspect.signature(factory).bind(**kwargs)
+    except TypeError as err:
+        raise ValueError(f"task {task!r} does not take the arguments {sorted(kwargs)} ({err})") from None
+    except ValueError:
+        pass  # no signature to check (a builtin): the call says
+    env = factory(**kwargs)
+    if not isinstance(env, ParallelEnv):
+        raise TypeError(f"task {task!r}: its factory returned {type(env).__name__}, expected a PettingZoo ParallelEnv")
+    return env

@@ -1,5 +1,5 @@
 import sys
 
-from sb3_marl.zoo.train import main
+from sb3_marl.zoo.cli import main
 
 sys.exit(main())

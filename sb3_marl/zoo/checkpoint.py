@@ -109,9 +109,7 @@ def _write_failed(err: OSError, run_dir: str, what: str, needed: int) -> Checkpo
     return CheckpointWriteError(f"cannot write {what} in {run_dir}: {err.strerror or err}")
 
 
-def save_checkpoint(
-    model: Any, run_dir: str, extra: dict[str, Any], exact: bool = True, keep_buffers: int = 2
-) -> int:
+def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool = True, keep_buffers: int = 2) -> int:
     """Write a checkpoint of ``model`` at its current step; ``exact=False`` (e.g. after Ctrl-C, when the envs
     may be mid-step) drops the env states, and the resumed run starts new episodes.
 

@@ -11,13 +11,18 @@ import os
 import sys
 
 import numpy as np
-import torch as th
 import yaml
 
-from sb3_marl.envs import MultiAgentEnv, known_tasks, make_parallel_env, unknown_task_message
-from sb3_marl.envs.wrappers import parallel_env_wrapper
-from sb3_marl.zoo.config import ALGO_NAMES, ALGOS
-from sb3_marl.zoo.train import RUN_FILE, UserError, check_can_write_in
+from sb3_marl.zoo.cli import (
+    ALGO_NAMES,
+    RUN_FILE,
+    UserError,
+    check_can_write_in,
+    import_gym_packages,
+    plausible_task,
+    task_folder_name,
+    unknown_task_line,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--algo", default="rec_maddpg", choices=ALGO_NAMES, help="its runs' folder in --log-folder")
     parser.add_argument("--task", "--env", dest="task", default=None, help="the task (--env: rl_zoo3's name)")
     parser.add_argument("-f", "--log-folder", default="logs")
+    parser.add_argument(
+        "--gym-packages", nargs="+", default=[], metavar="MODULE", help="modules imported first (the run's own too)"
+    )
     parser.add_argument("--exp-id", type=int, default=0, help="run number N of <task>_<N> (0: the latest)")
     parser.add_argument("--folder", default=None, help="a run folder, instead of --algo/--task/--exp-id")
     which = parser.add_mutually_exclusive_group()
@@ -46,20 +54,26 @@ def find_run(args: argparse.Namespace) -> str:
         return args.folder
     if args.task is None:
         raise UserError("give --task (with --algo, --exp-id) or --folder RUN_DIR")
-    if args.task not in known_tasks():
-        raise UserError(unknown_task_message(args.task))
-    folder = os.path.join(args.log_folder, args.algo)
+    import_gym_packages(args.gym_packages)
+    if args.gym_packages:  # they filled the registry
+        from sb3_marl.envs import is_known_task, unknown_task_message
+
+        if not is_known_task(args.task):
+            raise UserError(unknown_task_message(args.task))
+    elif not plausible_task(args.task, []):
+        raise UserError(unknown_task_line(args.task))
+    folder, task = os.path.join(args.log_folder, args.algo), task_folder_name(args.task)
     ids = sorted(
         int(name.rpartition("_")[2])
         for name in (os.listdir(folder) if os.path.isdir(folder) else [])
-        if name.rpartition("_")[0] == args.task and name.rpartition("_")[2].isdigit()
+        if name.rpartition("_")[0] == task and name.rpartition("_")[2].isdigit()
     )
     if not ids:
         raise UserError(f"no runs of {args.algo} on {args.task} in {folder}")
     exp_id = ids[-1] if args.exp_id == 0 else args.exp_id
     if exp_id not in ids:
-        raise UserError(f"no run {args.task}_{exp_id} in {folder}; runs: {', '.join(f'{args.task}_{i}' for i in ids)}")
-    return os.path.join(folder, f"{args.task}_{exp_id}")
+        raise UserError(f"no run {task}_{exp_id} in {folder}; runs: {', '.join(f'{task}_{i}' for i in ids)}")
+    return os.path.join(folder, f"{task}_{exp_id}")
 
 
 def model_file(run_dir: str, task: str, args: argparse.Namespace) -> str:
@@ -68,7 +82,7 @@ def model_file(run_dir: str, task: str, args: argparse.Namespace) -> str:
     elif args.load_checkpoint is not None:
         path = os.path.join(run_dir, f"rl_model_{args.load_checkpoint}_steps.zip")
     else:
-        path = os.path.join(run_dir, f"{task}.zip")
+        path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
     if not os.path.isfile(path):
         models = sorted(f for f in os.listdir(run_dir) if f.endswith(".zip"))
         raise UserError(f"{path} does not exist; models in {run_dir}: {', '.join(models) or 'none'}")
@@ -85,7 +99,6 @@ def write_gif(frames: list[np.ndarray], path: str, fps: int = 10) -> None:
 
 
 def enjoy(args: argparse.Namespace) -> int:
-    th.set_num_threads(1)
     if args.n_episodes < 1:
         raise UserError(f"--n-episodes must be >= 1, got {args.n_episodes}")
     if args.gif is not None and not args.gif.endswith(".gif"):
@@ -98,13 +111,25 @@ def enjoy(args: argparse.Namespace) -> int:
     run_dir = find_run(args)
     with open(os.path.join(run_dir, RUN_FILE)) as f:
         run = yaml.safe_load(f)
+    # the models and tasks: after the checks, so that a mistake is answered at once
+    import torch as th
+
+    from sb3_marl.envs import MultiAgentEnv, make_parallel_env
+    from sb3_marl.envs.wrappers import parallel_env_wrapper
+    from sb3_marl.zoo.config import ALGOS
+
+    th.set_num_threads(1)
     task, algo = run["task"], run["algo"]
+    import_gym_packages(run.get("gym_packages") or [])
     path = model_file(run_dir, task, args)
     env_kwargs = dict(run.get("env_kwargs") or {})
     if args.gif is not None:
         env_kwargs["render_mode"] = "rgb_array"
     wrap = parallel_env_wrapper((run.get("hyperparams") or {}).get("env_wrapper"))
-    parallel_env = make_parallel_env(task, **env_kwargs)
+    try:
+        parallel_env = make_parallel_env(task, **env_kwargs)
+    except (ValueError, TypeError) as err:
+        raise UserError(str(err)) from None
     env = MultiAgentEnv(parallel_env if wrap is None else wrap(parallel_env))
     try:
         model = ALGOS[algo].load(path, device="cpu")

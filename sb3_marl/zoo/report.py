@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_marl.zoo.cli import task_folder_name
 from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
 from sb3_marl.zoo.sweep import RESULTS_FILE
 
@@ -171,7 +172,7 @@ def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_di
                 ax.set_ylabel("success rate")
                 ax.set_ylim(-0.05, 1.05)
                 ax.legend()
-            written.append(_save(fig, os.path.join(out_dir, f"curves_{task}_{kind}.png")))
+            written.append(_save(fig, os.path.join(out_dir, f"curves_{task_folder_name(task)}_{kind}.png")))
             for metric, label in (("final_success", "final success rate"), ("final_return", "final return")):
                 fig, ax = plt.subplots(figsize=(6, 4))
                 for algo in algos:
@@ -196,7 +197,7 @@ def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_di
                 ax.set_ylabel(label)
                 ax.set_title(task)
                 ax.legend()
-                written.append(_save(fig, os.path.join(out_dir, f"{metric}_{task}_{kind}.png")))
+                written.append(_save(fig, os.path.join(out_dir, f"{metric}_{task_folder_name(task)}_{kind}.png")))
     return written
 
 

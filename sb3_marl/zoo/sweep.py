@@ -34,10 +34,16 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_marl.envs import known_tasks, unknown_task_message
-from sb3_marl.envs.vec_env import BACKENDS
-from sb3_marl.zoo.config import ALGO_NAMES
-from sb3_marl.zoo.train import RUN_FILE
+from sb3_marl.zoo.cli import (
+    ALGO_NAMES,
+    BACKENDS,
+    RUN_FILE,
+    UserError,
+    import_gym_packages,
+    plausible_task,
+    task_folder_name,
+    unknown_task_line,
+)
 
 RESULTS_FILE = "sweep_results.csv"
 COLUMNS = (
@@ -70,7 +76,7 @@ class Cell:
     @property
     def name(self) -> str:
         noise = "none" if self.noise_kind == "none" else f"{self.noise_kind}{self.noise_level:g}"
-        return f"{self.task}_{noise}_s{self.seed}"
+        return f"{task_folder_name(self.task)}_{noise}_s{self.seed}"
 
     def run_dir(self, log_folder: str) -> str:
         return os.path.join(log_folder, self.algo, self.name)
@@ -198,7 +204,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m sb3_marl.zoo.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--grid", default=None, metavar="FILE", help="YAML grid (its keys replace the flags)")
-    parser.add_argument("--tasks", default="speaker_listener")
+    parser.add_argument(
+        "--tasks", default="speaker_listener", help="comma-separated tasks (own ones too: a name or 'module:function')"
+    )
+    parser.add_argument(
+        "--gym-packages",
+        nargs="+",
+        default=[],
+        metavar="MODULE",
+        help="modules imported first, in the sweep and in every run (e.g. ones that register own tasks)",
+    )
     parser.add_argument("--algos", default="maddpg,rec_maddpg", help=f"of {', '.join(ALGO_NAMES)}")
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--seeds", default=None, help="comma-separated seeds, e.g. 0,1,2")
@@ -301,13 +316,24 @@ def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]
     return normalised(data)
 
 
-def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser) -> list[Cell]:
-    """The cells of one grid (flags or one group of a grid file), checked."""
+def task_problem(gym_packages: list[str]) -> Any:
+    """What is wrong with a task name (None: nothing): without ``--gym-packages`` checked without importing the
+    tasks; with them, against the registry they filled."""
+    if gym_packages:
+        from sb3_marl.envs import is_known_task, unknown_task_message
+
+        return lambda task: None if is_known_task(task) else unknown_task_message(task)
+    return lambda task: None if plausible_task(task, []) else unknown_task_line(task)
+
+
+def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser, problem: Any = None) -> list[Cell]:
+    """The cells of one grid (flags or one group of a grid file), checked (``problem``: :func:`task_problem`)."""
+    problem = problem or task_problem([])
     tasks = parse_list(spec.tasks, str, "--tasks", parser)
     algos = parse_list(spec.algos, str, "--algos", parser)
     for task in tasks:
-        if task not in known_tasks():
-            parser.error(unknown_task_message(task))
+        if problem(task) is not None:
+            parser.error(problem(task))
     for algo in algos:
         if algo not in ALGO_NAMES:
             parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGO_NAMES)}")
@@ -333,6 +359,12 @@ def main(argv: list[str] | None = None) -> int:
     args, passthrough = parser.parse_known_args(argv)
     if args.env_backend is not None:
         passthrough = [*passthrough, "--backend", args.env_backend]
+    try:
+        import_gym_packages(args.gym_packages)
+    except UserError as err:
+        parser.error(str(err))
+    if args.gym_packages:
+        passthrough = [*passthrough, "--gym-packages", *args.gym_packages]
     specs = [args]
     if args.grid:
         from_file = grid_from_file(args.grid, parser)
@@ -355,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
             args.workers = min(args.workers, local_gpu_workers(args.gpus_per_run, parser))
     cells, seen = [], set()
     for spec in specs:
-        for cell in cells_of(spec, parser):
+        for cell in cells_of(spec, parser, task_problem(args.gym_packages)):
             if (cell.algo, cell.name) not in seen:  # a cell in two groups runs once
                 seen.add((cell.algo, cell.name))
                 cells.append(cell)

@@ -1,4 +1,5 @@
-"""Train an agent team with the YAML hyperparameters of rl_zoo3's kind: ``python -m sb3_marl.zoo --task spread``.
+"""Train an agent team with the YAML hyperparameters of rl_zoo3's kind: ``python -m sb3_marl.zoo --task spread``
+(the command line: :mod:`sb3_marl.zoo.cli`).
 
 The run goes to ``<log-folder>/<algo>/<task>_<N>/`` (final model ``<task>.zip``, ``best_model.zip``,
 ``evaluations.npz``, ``monitor.csv``, checkpoints, ``<task>/config.yml``, ``<task>/args.yml``, ``command.txt``)
@@ -13,7 +14,6 @@ import os
 import shlex
 import signal
 import sys
-import tempfile
 import threading
 import time
 from typing import Any
@@ -29,12 +29,25 @@ from stable_baselines3.common.type_aliases import TrainFreq
 from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
 from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.common.utils import keep_freed_memory
-from sb3_marl.envs import THESIS_TASKS, known_tasks, make_vec_env, unknown_task_message
+from sb3_marl.envs import (
+    THESIS_TASKS,
+    is_known_task,
+    make_vec_env,
+    task_factory,
+    unknown_task_message,
+)
 from sb3_marl.envs.batched import BatchedParticleVecEnv
-from sb3_marl.envs.vec_env import BACKENDS
 from sb3_marl.zoo import checkpoint as ckpt
+from sb3_marl.zoo.cli import (
+    RUN_FILE,
+    UserError,
+    build_parser,
+    check_arguments,
+    check_writable_folder,
+    import_gym_packages,
+    task_folder_name,
+)
 from sb3_marl.zoo.config import (
-    ALGO_NAMES,
     ALGOS,
     RUN_KEYS,
     SCHEDULE_KEYS,
@@ -52,13 +65,8 @@ from sb3_marl.zoo.config import (
 )
 from sb3_marl.zoo.console import ConsoleProgress, EnvStepTableOutput
 
-RUN_FILE = "run.yml"  # marks a folder as a zoo run and records its progress
 #: runs of at least this many env steps compile the agent-model step unless their hyperparameters say otherwise
 COMPILE_MIN_TIMESTEPS = 300_000
-
-
-class UserError(Exception):
-    """A mistake on the command line: printed as one message, exit code 2."""
 
 
 class Terminated(KeyboardInterrupt):
@@ -90,26 +98,6 @@ class RunFolderGuard(BaseCallback):
         return True
 
 
-def check_writable_folder(path: str, flag: str) -> None:
-    """``path`` is a folder we can write in, or one we can create: a UserError naming it otherwise. Nothing stays
-    written (a temporary file in the nearest existing folder, removed at once)."""
-    existing = os.path.abspath(path)
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not os.path.isdir(existing):
-        raise UserError(f"{flag} {path}: {existing} is a file, not a folder")
-    check_can_write_in(existing, f"{flag} {path}")
-
-
-def check_can_write_in(folder: str, what: str) -> None:
-    """A temporary file in ``folder``, removed at once; a UserError starting with ``what`` when it cannot be."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as err:
-        raise UserError(f"{what}: cannot write in {folder} ({err.strerror or err})") from None
-
-
 def check_device(device: str | None) -> None:
     if device is None:
         return
@@ -117,82 +105,6 @@ def check_device(device: str | None) -> None:
         th.device(device)
     except (RuntimeError, TypeError):
         raise UserError(f"--device {device!r} is not a torch device; accepted: auto, cpu, cuda, cuda:N, mps") from None
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m sb3_marl.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--task",
-        "--env",
-        dest="task",
-        help="a thesis task (speaker_listener, reference, spread) or an mpe2 module name (--env: rl_zoo3's name)",
-    )
-    parser.add_argument(
-        "--algo",
-        default="rec_maddpg",
-        choices=ALGO_NAMES,
-        help="algorithm (default: rec_maddpg); rec_maddpg_lstm_actor: rec_maddpg with recurrent actors",
-    )
-    parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="env steps (default: the YAML's)")
-    parser.add_argument("--seed", type=int, default=None, help="random seed (default: drawn and recorded)")
-    parser.add_argument("--other-obs-sigma", type=float, default=None, help="std of the noise on others' obs")
-    parser.add_argument("--other-act-tau", type=float, default=None, help="Gumbel-Softmax tau on others' actions")
-    parser.add_argument("--n-envs", type=int, default=None, help="env copies (default: the YAML's)")
-    parser.add_argument("-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters")
-    parser.add_argument("-conf", "--conf-file", default=None, help="own YAML file (default: zoo_configs/<algo>.yml)")
-    parser.add_argument("--env-kwargs", nargs="+", metavar="KEY:VALUE", help="task arguments, e.g. max_cycles:25")
-    parser.add_argument("--eval-freq", type=int, default=1000, help="env steps between evaluations (<= 0: none)")
-    parser.add_argument("--eval-episodes", type=int, default=50, help="deterministic episodes per evaluation")
-    parser.add_argument("--save-freq", type=int, default=100_000, help="env steps between checkpoints (<= 0: none)")
-    parser.add_argument("-f", "--log-folder", default="logs", help="log folder (default: logs)")
-    parser.add_argument(
-        "-tb", "--tensorboard-log", default=None, help="TensorBoard folder (default: <log-folder>/tensorboard)"
-    )
-    parser.add_argument("--run-name", default=None, help="run folder name instead of <task>_<N>")
-    parser.add_argument("-i", "--trained-agent", default=None, help="continue training this model (.zip)")
-    parser.add_argument(
-        "--device", default=None, help="torch device (default: cpu; with --resume, the run's own unless given)"
-    )
-    parser.add_argument(
-        "-P", "--progress", action="store_true", help="a progress bar even when the output is not a terminal"
-    )
-    parser.add_argument(
-        "--log-interval",
-        type=int,
-        default=25_000,
-        help="env steps between two log tables (and progress lines when piped) on the console (default: 25,000)",
-    )
-    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue an interrupted run")
-    parser.add_argument(
-        "--keep-buffers",
-        type=int,
-        default=2,
-        choices=(1, 2),
-        help="replay buffers kept beside the checkpoints: 2 (default: the newest and the previous one) or 1",
-    )
-    parser.add_argument(
-        "--save-replay-buffer",
-        action="store_true",
-        help="keep the checkpoints' replay buffers (and state files) when the run finishes (rl_zoo3's flag; by "
-        "default a finished run deletes what only a resume reads and keeps its models)",
-    )
-    parser.add_argument(
-        "--backend",
-        default="auto",
-        choices=BACKENDS,
-        help="env simulation: batched NumPy (auto: where the task has it) or mpe2 (the reference path)",
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch threads (default: 1 for MADDPG, whose small updates a second thread does not speed up; 2 for "
-        "Rec-MADDPG, or the cores if fewer; run parallel jobs with 1 each)",
-    )
-    parser.add_argument("-v", "--verbose", type=int, default=1, help="0: quiet, 1: info, 2: debug")
-    return parser
 
 
 def next_run_id(folder: str, task: str) -> int:
@@ -245,34 +157,17 @@ def _write_yaml(path: str, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
-    """The run's settings from the command line (new run) or from its folder (``--resume``)."""
-    if args.resume:
-        run_dir = args.resume.rstrip("/")
-        run_file = os.path.join(run_dir, RUN_FILE)
-        if not os.path.isfile(run_file):
-            raise UserError(f"--resume {args.resume}: not a zoo run folder (no {RUN_FILE} in it)")
-        with open(run_file) as f:
-            run = yaml.safe_load(f)
-        run["run_dir"] = run_dir
-        run["hyperparams"] = validate_hyperparams(run["hyperparams"], os.path.join(run_dir, RUN_FILE))
-        if args.device is not None:  # e.g. a run started on a GPU machine, continued on a CPU one
-            run["device"] = args.device
-        return run
-
-    if args.task is None:
-        parser.error("--task is required (or --resume RUN_DIR)")
-    if args.task not in known_tasks():
+def resolve_hyperparams(args: argparse.Namespace) -> tuple[str, dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """A new run's algorithm, hyperparameters (the YAML's entry for the task, then ``-params``, the variant's
+    settings and the flags), the overrides given on the command line, and the task's arguments; the task checked
+    (``--gym-packages`` imported first)."""
+    import_gym_packages(args.gym_packages)
+    if not is_known_task(args.task):
         raise UserError(unknown_task_message(args.task))
-    for flag, value in (("--n-envs", args.n_envs), ("--n-timesteps", args.n_timesteps)):
-        if value is not None and value < 1:
-            raise UserError(f"{flag} must be >= 1, got {value}")
-    if args.eval_episodes < 1:
-        raise UserError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-    if args.threads is not None and args.threads < 1:
-        raise UserError(f"--threads must be >= 1, got {args.threads}")
-    if args.log_interval < 1:
-        raise UserError(f"--log-interval must be >= 1 env step, got {args.log_interval}")
+    try:
+        task_factory(args.task)  # an own task's module imported: a bad entry point fails before anything is written
+    except ValueError as err:
+        raise UserError(str(err)) from None
     algo, variant = resolve_algo(args.algo)
     conf_file = args.conf_file or default_config_file(algo)
     hyperparams = task_hyperparams(conf_file, args.task)
@@ -303,7 +198,28 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
     if hyperparams.get("thesis_code_compat") and args.task in THESIS_TASKS:
         # the thesis code's semantics include its tasks (as the library does for a task name; run.yml records it)
         env_kwargs.setdefault("thesis_code", True)
+    return algo, hyperparams, overrides, env_kwargs
+
+
+def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """The run's settings from the command line (new run) or from its folder (``--resume``)."""
+    if args.resume:
+        run_dir = args.resume.rstrip("/")
+        run_file = os.path.join(run_dir, RUN_FILE)
+        if not os.path.isfile(run_file):
+            raise UserError(f"--resume {args.resume}: not a zoo run folder (no {RUN_FILE} in it)")
+        with open(run_file) as f:
+            run = yaml.safe_load(f)
+        run["run_dir"] = run_dir
+        import_gym_packages([*run.get("gym_packages", []), *args.gym_packages])
+        run["hyperparams"] = validate_hyperparams(run["hyperparams"], os.path.join(run_dir, RUN_FILE))
+        if args.device is not None:  # e.g. a run started on a GPU machine, continued on a CPU one
+            run["device"] = args.device
+        return run
+
+    algo, hyperparams, overrides, env_kwargs = resolve_hyperparams(args)
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % (2**31))
+    folder_task = task_folder_name(args.task)
 
     label = algo_label(algo, hyperparams)
     algo_folder = os.path.join(args.log_folder, label)
@@ -316,8 +232,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
                 f"run folder {os.path.join(algo_folder, name)} exists; continue it with --resume, or pick another name"
             )
     else:
-        run_id = next_run_id(algo_folder, args.task)
-        name = f"{args.task}_{run_id}"
+        run_id = next_run_id(algo_folder, folder_task)
+        name = f"{folder_task}_{run_id}"
     tb_root = args.tensorboard_log or os.path.join(args.log_folder, "tensorboard")
     check_writable_folder(args.log_folder, "-f/--log-folder")
     check_writable_folder(tb_root, "-tb/--tensorboard-log")
@@ -326,13 +242,14 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "algo": algo,
         "label": label,
         "task": args.task,
+        "gym_packages": list(args.gym_packages),
         "seed": seed,
         "hyperparams": hyperparams,
         "env_kwargs": env_kwargs,
         "eval_freq": args.eval_freq,
         "eval_episodes": args.eval_episodes,
         "save_freq": args.save_freq,
-        "tensorboard_dir": os.path.join(tb_root, args.task, f"{tensorboard_name(algo, label)}_{run_id}"),
+        "tensorboard_dir": os.path.join(tb_root, folder_task, f"{tensorboard_name(algo, label)}_{run_id}"),
         "tensorboard_root": tb_root,
         "trained_agent": args.trained_agent,
         # what -i's saved model takes from the command line (its other hyperparameters are the file's)
@@ -367,7 +284,7 @@ def resolved_hyperparams(model: Any, given: dict[str, Any]) -> dict[str, Any]:
 def claim_run_dir(run: dict[str, Any]) -> None:
     """Create the run folder and its TensorBoard folder exclusively (``mkdir``), taking the next free ``<task>_<N>``
     when another run started at the same moment took this one: runs started together never share a folder."""
-    algo_folder, task = os.path.dirname(run["run_dir"]), run["task"]
+    algo_folder, task = os.path.dirname(run["run_dir"]), task_folder_name(run["task"])
     os.makedirs(algo_folder, exist_ok=True)
     while True:
         try:
@@ -396,7 +313,7 @@ def write_run_files(
     run: dict[str, Any], args: argparse.Namespace, argv: list[str], hyperparams: dict[str, Any]
 ) -> None:
     claim_run_dir(run)
-    run_dir, task = run["run_dir"], run["task"]
+    run_dir, task = run["run_dir"], task_folder_name(run["task"])
     os.makedirs(os.path.join(run_dir, task), exist_ok=True)
     _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(hyperparams))
     _write_yaml(os.path.join(run_dir, task, "args.yml"), {k: v for k, v in vars(args).items()})
@@ -411,10 +328,12 @@ def save_run_file(run: dict[str, Any]) -> None:
     _write_yaml(os.path.join(run["run_dir"], RUN_FILE), data)
 
 
-def env_backend_line(env: Any, requested: str, env_wrapper: Any) -> str:
+def env_backend_line(env: Any, requested: str, env_wrapper: Any, task: str = "") -> str:
     """Which simulation a run uses, and why it is not the batched one where it was not asked for."""
     if isinstance(env, BatchedParticleVecEnv):
         return "batched backend (NumPy, all copies at once)"
+    if task and task_factory(task) is not None:
+        return "the own task's ParallelEnv, one per env copy (DummyVecEnv)"
     if requested == "mpe2":
         return "mpe2 backend (--backend mpe2)"
     if env_wrapper is not None:
@@ -573,7 +492,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         print(f"{display_name(run)} on {task}: {total:,} env steps, {n_envs} env copies, seed {run['seed']}")
         print(f"Logs: {run_dir}")
         print(f"TensorBoard: tensorboard --logdir {run['tensorboard_root']}")
-        print(f"Env: {env_backend_line(env, backend, hp.get('env_wrapper'))}; device: {model.device}")
+        print(f"Env: {env_backend_line(env, backend, hp.get('env_wrapper'), task)}; device: {model.device}")
         if getattr(model, "compile_agent_models", False) and model._compile_fallback is None:
             print(
                 "Agent models: compiled update rounds (torch.compile); the first round compiles them, up to a "
@@ -625,7 +544,8 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
 
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
-    atomic_model_save(model, os.path.join(run_dir, f"{task}.zip"))
+    model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
+    atomic_model_save(model, model_path)
     if not run.get("save_replay_buffer"):
         ckpt.remove_resume_files(run_dir)
     run["finished"] = True
@@ -639,11 +559,24 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
                 f"  final evaluation: success rate {eval_cb.last_success_rate:.2f}, "
                 f"mean return {eval_cb.last_mean_reward:.2f} ({run['eval_episodes']} episodes)"
             )
-        print(f"  model: {os.path.join(run_dir, task + '.zip')}")
+        print(f"  model: {model_path}")
     env.close()
     if eval_env is not None:
         eval_env.close()
     return 0
+
+
+def run_command(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    """Train, or with ``-optimize`` tune; a user's mistake is one message and exit code 2."""
+    try:
+        if args.optimize_hyperparameters:
+            from sb3_marl.zoo.optimize import optimize
+
+            return optimize(args, argv)
+        return train(args, parser, argv)
+    except (UserError, ConfigError, ckpt.CheckpointWriteError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -651,10 +584,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return train(args, parser, argv)
-    except (UserError, ConfigError, ckpt.CheckpointWriteError) as err:
+        check_arguments(args, parser)
+    except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    return run_command(args, parser, argv)
 
 
 if __name__ == "__main__":
