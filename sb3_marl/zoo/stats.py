@@ -40,7 +40,11 @@ def welch_t_test(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.size < 2 or b.size < 2 or (np.ptp(a) == 0 and np.ptp(b) == 0):
         return float("nan"), float("nan")
+    import warnings
+
     from scipy import stats  # a second and a half to import: only when a report compares
 
-    result = stats.ttest_ind(a, b, equal_var=False)
+    with warnings.catch_warnings():  # a constant side (every seed at 0.24) is a valid sample, not a user's problem
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = stats.ttest_ind(a, b, equal_var=False)
     return float(result.statistic), float(result.pvalue)
