@@ -218,6 +218,13 @@ def test_actor_loss_by_hand():
     assert losses[1].item() == pytest.approx(expected.item(), rel=1e-6)
 
 
+def member_grads(member):
+    """A stacked network member's slices of the stacked gradients (after a backward pass)."""
+    for weight, bias in zip(member.stack.weights, member.stack.biases):
+        yield weight.grad[member.g]
+        yield bias.grad[member.g]
+
+
 def test_gradient_clipping_per_agent():
     model = small_model(max_grad_norm=0.5)
     batch = _hand_batch(model)
@@ -225,11 +232,11 @@ def test_gradient_clipping_per_agent():
     total, _, _ = model.critic_loss(batch)
     model.policy.critic_optimizer.zero_grad()
     total.backward()
-    norms_before = [th.norm(th.stack([g.norm() for g in c.grads()])).item() for c in model.policy.critics]
+    norms_before = [th.norm(th.stack([g.norm() for g in member_grads(c)])).item() for c in model.policy.critics]
     assert min(norms_before) > 0.5
     model._clip(model.policy.critics)
     for critic in model.policy.critics:
-        norm = th.norm(th.stack([g.norm() for g in critic.grads()])).item()
+        norm = th.norm(th.stack([g.norm() for g in member_grads(critic)])).item()
         assert norm == pytest.approx(0.5, rel=1e-4)
 
 

@@ -180,16 +180,23 @@ def _loop_targets(model, batch, compat):
                 for t in range(length):
                     nxt = batch.next_obs[i, b, t][None]
                     a_next = _loop_target_actions(model, i, nxt)
-                    x_next = policy.critic_input(i, nxt, a_next)
+                    x_next = critic_input(policy, i, nxt, a_next)
                     if compat:
                         q_next, hc, cc = critic.step(x_next, hc, cc)
                     else:
-                        x = policy.critic_input(i, batch.obs[i, b, t][None], batch.actions[i, b, t][None])
+                        x = critic_input(policy, i, batch.obs[i, b, t][None], batch.actions[i, b, t][None])
                         _, h, c = critic.step(x, h, c)
                         q_next, _, _ = critic.step(x_next, h, c)
                     r = batch.rewards[b, t, i]
                     out[i, b, t, 0] = r + model.gamma * (1 - batch.terminated[b, t, 0]) * q_next[0, 0]
     return out
+
+
+def critic_input(policy, i, joint_obs, joint_actions):
+    """Q_i's input from agent i's view: all observations and actions, or only its own (``local``)."""
+    if policy.critic_inputs == "local":
+        return th.cat([joint_obs[..., policy.obs_slices[i]], joint_actions[..., policy.act_slices[i]]], dim=-1)
+    return th.cat([joint_obs, joint_actions], dim=-1)
 
 
 def _loop_actor_losses(model, batch, compat):
@@ -208,12 +215,12 @@ def _loop_actor_losses(model, batch, compat):
                 logits = policy.actors[i](obs[:, policy.obs_slices[i]])
                 actions = batch.actions[i, b, t][None].clone()
                 actions[:, policy.act_slices[i]] = policy.to_action(i, logits)
-                q, h_branch, c_branch = critic.step(policy.critic_input(i, obs, actions), h, c)
+                q, h_branch, c_branch = critic.step(critic_input(policy, i, obs, actions), h, c)
                 if compat:
                     h, c = h_branch.detach(), c_branch.detach()
                 else:
                     with th.no_grad():
-                        _, h, c = critic.step(policy.critic_input(i, obs, batch.actions[i, b, t][None]), h, c)
+                        _, h, c = critic.step(critic_input(policy, i, obs, batch.actions[i, b, t][None]), h, c)
                 q_sum = q_sum + q[0, 0]
                 reg_sum = reg_sum + (logits**2).mean()
                 count += 1

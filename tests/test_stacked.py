@@ -167,7 +167,7 @@ def _assert_layout_equals_per_member_functions(
     actions = layout.softmax(logits)
     values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01  # any positive points
     offsets = np.cumsum([0, *dims])
-    log_prob = layout.per_member(layout.relaxed_log_prob(logits, values, temperature=1.0))
+    log_prob = layout.per_member(layout.log_prob_and_entropy(logits, values, temperature=1.0)[0])
     entropy = layout.per_member(layout.entropy(logits))
     for g, split in enumerate(SPLITS):
         member_logits = logits[g, ..., : dims[g]]
@@ -216,7 +216,7 @@ def test_entropy_gradient_is_finite_with_padding():
     layout = SegmentedSimplex(SPLITS, width=8)
     logits = _stacked_logits(2).requires_grad_(True)
     values = th.softmax(th.randn(4, 7, 19), -1)
-    (layout.entropy(logits).sum() + layout.relaxed_log_prob(logits, values).sum()).backward()
+    (layout.entropy(logits).sum() + layout.log_prob_and_entropy(logits, values)[0].sum()).backward()
     assert th.isfinite(logits.grad).all()
 
 
@@ -268,13 +268,6 @@ def test_closed_form_agent_model_gradients_equal_autograd(task, compat):
         assert first[g, width:].abs().sum() == 0
 
 
-def test_backward_relu_refuses_other_activations():
-    net = StackedMLP(IN_DIMS, OUT_DIMS, ARCH, nn.Tanh)
-    out, inputs = net.forward_keeping_inputs(th.zeros(3, 2, max(IN_DIMS)))
-    with pytest.raises(TypeError, match="needs ReLU activations.*Tanh"):
-        net.backward_relu(inputs, th.ones_like(out))
-
-
 @pytest.mark.parametrize("use_agent_models", [False, True])
 def test_target_actions_equal_the_per_agent_loop(use_agent_models):
     model = _model("spread", use_agent_models=use_agent_models, other_obs_sigma=0.5)
@@ -298,6 +291,6 @@ def test_actor_loss_equals_the_per_agent_loop():
         logits = policy.actors[i](batch.obs[i][:, policy.obs_slices[i]])
         actions = batch.actions[i].clone()
         actions[:, policy.act_slices[i]] = policy.to_action(i, logits)
-        q = policy.critics[i](policy.critic_input(i, batch.obs[i], actions))
+        q = policy.critics[i](th.cat([batch.obs[i], actions], -1))  # Q_i(x, a_1..a_n): the joint critic
         expected = -q.mean() + model.actor_logit_reg * (logits**2).mean()
         assert losses[i].item() == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)

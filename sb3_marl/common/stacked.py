@@ -144,7 +144,7 @@ class StackedMLP(nn.Module):
 
     def forward_keeping_inputs(self, x: th.Tensor) -> tuple[th.Tensor, list[th.Tensor]]:
         """:meth:`forward` without autograd, also returning every layer's input ``(G, N, width)`` for
-        :meth:`backward_relu`."""
+        :meth:`relu_grads`."""
         lead = x.shape[1:-1]
         h = x.reshape(self.n_members, -1, x.shape[-1])
         inputs = []
@@ -181,12 +181,6 @@ class StackedMLP(nn.Module):
         """Store :meth:`relu_grads` in the weights' and biases' ``.grad`` (replacing what was there)."""
         for weight, bias, (grad_weight, grad_bias) in zip(self.weights, self.biases, grads):
             weight.grad, bias.grad = grad_weight, grad_bias
-
-    def backward_relu(self, inputs: list[th.Tensor], grad_output: th.Tensor) -> None:
-        """:meth:`relu_grads` stored in the ``.grad`` of the weights and biases."""
-        if not isinstance(self.activation, nn.ReLU):
-            raise TypeError(f"backward_relu needs ReLU activations, this network uses {type(self.activation).__name__}")
-        self.set_grads(self.relu_grads(inputs, grad_output))
 
     def pad_inputs(self, parts: Sequence[th.Tensor]) -> th.Tensor:
         """Stack one input per member ``(..., in_dims[g])`` into ``(G, ..., in_max)`` with zero padding."""
@@ -251,12 +245,6 @@ class StackedMember:
         for weight, bias in zip(self.stack.weights, self.stack.biases):
             yield weight[self.g]
             yield bias[self.g]
-
-    def grads(self) -> Iterator[th.Tensor]:
-        """The member's slices of the stacked gradients (after a backward pass)."""
-        for weight, bias in zip(self.stack.weights, self.stack.biases):
-            yield weight.grad[self.g]
-            yield bias.grad[self.g]
 
 
 class SegmentedSimplex:
@@ -421,12 +409,6 @@ class SegmentedSimplex:
         pi = _exp(log_pi)
         grad = (self.sizes.unsqueeze(-1) * w - 1.0 + entropy_coef * pi * (log_pi + entropy.unsqueeze(-1))) * scale
         return losses, self.ungather(grad)
-
-    def relaxed_log_prob(
-        self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
-    ) -> th.Tensor:
-        """Gumbel-Softmax log density per sub-space ``(..., S)`` (see :meth:`log_prob_and_entropy`)."""
-        return self.log_prob_and_entropy(logits, values, temperature, eps)[0]
 
     def entropy(self, logits: th.Tensor) -> th.Tensor:
         """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""

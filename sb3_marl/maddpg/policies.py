@@ -307,12 +307,6 @@ class MADDPGPolicy(BasePolicy):
         return self.joint_actions(self.actors(stacked), explore=not deterministic)
 
     # -- critic inputs ----------------------------------------------------------------------------------
-    def critic_input(self, i: int, joint_obs: th.Tensor, joint_actions: th.Tensor) -> th.Tensor:
-        """Q_i's input from agent i's view: all observations and actions, or only its own (``local``)."""
-        if self.critic_inputs == "local":
-            return th.cat([joint_obs[..., self.obs_slices[i]], joint_actions[..., self.act_slices[i]]], dim=-1)
-        return th.cat([joint_obs, joint_actions], dim=-1)
-
     def critic_inputs_all(self, obs_views: th.Tensor, act_views: th.Tensor) -> th.Tensor:
         """Every agent's critic input from its view: ``(n, ..., joint_obs)``, ``(n, ..., joint_action)`` ->
         ``(n, ..., in_max)`` (zero-padded in ``local`` mode, where the agents' inputs differ in size)."""
