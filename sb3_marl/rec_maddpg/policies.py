@@ -23,25 +23,27 @@ def lstm_cell_reference(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.T
     return th.sigmoid(o) * th.tanh(c_new), c_new
 
 
-def lstm_cell(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+def lstm_cell(gates: th.Tensor, c: th.Tensor, cell_input_doubled: bool = False) -> tuple[th.Tensor, th.Tensor]:
     """:func:`lstm_cell_reference` (the same inputs, the same values to float rounding, tested), computed with one
-    sigmoid: ``tanh(x) = 2 sigmoid(2x) - 1`` (see docs/performance.md)."""
-    return _one_sigmoid_cell(gates * cell_input_doubling(gates.shape[-1] // 4, gates), c)
+    sigmoid: ``tanh(x) = 2 sigmoid(2x) - 1`` (see docs/performance.md).
+
+    :param cell_input_doubled: the ``g`` block of ``gates`` is already doubled (:func:`cell_input_doubling` applied
+        to the weights once per pass, as the stacked passes do, instead of to the gates at every step)
+    """
+    if not cell_input_doubled:
+        gates = gates * cell_input_doubling(gates.shape[-1] // 4, gates)
+    i, f, g, o = th.sigmoid(gates).chunk(4, dim=-1)
+    c_new = f * c + i * (2 * g - 1)
+    return o * (2 * th.sigmoid(2 * c_new) - 1), c_new
 
 
 def cell_input_doubling(hidden_dim: int, like: th.Tensor) -> th.Tensor:
-    """``(4H,)`` factors that double the cell-input block ``g`` of LSTM pre-activations, as :func:`_one_sigmoid_cell`
-    takes them. Doubling is exact in floating point, so it may be applied to the weights instead (once per pass)."""
+    """``(4H,)`` factors that double the cell-input block ``g`` of LSTM pre-activations, as :func:`lstm_cell` takes
+    them with ``cell_input_doubled=True``. Doubling is exact in floating point, so it may be applied to the weights
+    instead (once per pass)."""
     scale = th.ones(4 * hidden_dim, dtype=like.dtype, device=like.device)
     scale[2 * hidden_dim : 3 * hidden_dim] = 2.0
     return scale
-
-
-def _one_sigmoid_cell(doubled_gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """The cell of :func:`lstm_cell` from pre-activations whose ``g`` block is already doubled."""
-    i, f, g, o = th.sigmoid(doubled_gates).chunk(4, dim=-1)
-    c_new = f * c + i * (2 * g - 1)
-    return o * (2 * th.sigmoid(2 * c_new) - 1), c_new
 
 
 @contextmanager
@@ -181,7 +183,7 @@ class StackedRecurrent:
             c = self.c0.unsqueeze(1).expand(a, b, -1)
             hs, cs = [h], [c]
             for t in range(length):
-                h, c = _one_sigmoid_cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c)
+                h, c = lstm_cell(th.baddbmm(x_proj[:, :, t], h, self.w_hh), c, cell_input_doubled=True)
                 hs.append(h)
                 cs.append(c)
             shape = (a, *lead, length + 1, -1)
@@ -193,7 +195,7 @@ class StackedRecurrent:
         a, lead = x.shape[0], x.shape[1:-1]
         # accumulated in place: baddbmm would first copy the (A, N, 4H) input projection into a new tensor
         gates = self._gates_input(x.reshape(a, -1, x.shape[-1])).baddbmm_(h.reshape(a, -1, h.shape[-1]), self.w_hh)
-        h_new, c_new = _one_sigmoid_cell(gates, c.reshape(a, -1, c.shape[-1]))
+        h_new, c_new = lstm_cell(gates, c.reshape(a, -1, c.shape[-1]), cell_input_doubled=True)
         out = affine(h_new, self.head_w, self.head_b)
         return out.reshape(a, *lead, -1), h_new.reshape(a, *lead, -1), c_new.reshape(a, *lead, -1)
 
