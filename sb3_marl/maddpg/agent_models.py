@@ -244,9 +244,34 @@ class AgentModels:
         policy.agent_models.set_grads(grads)
         return losses * scales, logits
 
+    def _choose_model_step(self) -> None:
+        """The one place that picks how the agent-model steps run (:attr:`_model_step`): ``"compiled"`` (rounds of
+        :func:`compiled_model_steps` graphs, asked for with ``compile_agent_models``), ``"closed_form"`` (eager
+        :meth:`_agent_model_grads`, then torch's Adam; every modelled action a simplex and ReLU networks) or
+        ``"autograd"`` (:meth:`_agent_model_losses` and backward: any actions and activations). Where compiling was
+        asked for and cannot be, it says why (once) and runs the best eager step."""
+        policy = self.policy
+        models = policy.agent_models
+        closed_form = models is not None and policy.all_simplex and isinstance(models.activation, th.nn.ReLU)
+        self._model_step = "closed_form" if closed_form else "autograd"
+        if not (getattr(self, "compile_agent_models", False) and models is not None):
+            return
+        if self.device.type != "cpu":
+            reason = f"the step compiles on the CPU only (device {self.device})"
+        elif not closed_form:
+            reason = "only the closed-form step (every action a simplex, ReLU networks) compiles"
+        elif (unsupported := adam_options_unsupported(policy.model_optimizer)) is not None:
+            reason = unsupported
+        elif callable(self.model_learning_rate):
+            reason = "the agent models' learning rate is a schedule (the compiled step takes a constant)"
+        else:
+            self._model_step = "compiled"
+            return
+        self._run_eagerly(reason)
+
     def _compiles_model_steps(self) -> bool:
         """Whether the rounds run as compiled graphs (``compile_agent_models``, no fallback yet)."""
-        return getattr(self, "compile_agent_models", False) and self._compile_fallback is None
+        return self._model_step == "compiled"
 
     def _sample_model_round(self) -> MultiAgentSamples:
         """:meth:`_sample_model_batches` as one batch (batch k: entries ``k * model_batch_size`` on)."""
@@ -302,8 +327,10 @@ class AgentModels:
         return batch_of(whole, steps - 1, steps), losses * scales, logits
 
     def _run_eagerly(self, reason: str) -> None:
-        """Give up compiling the agent-model step, and say why (once)."""
+        """Give up compiling the agent-model step, and say why (once): the eager closed form runs from here on."""
         self._compile_fallback = reason
+        if self._model_step == "compiled":
+            self._model_step = "closed_form"
         warnings.warn(
             f"compile_agent_models: {reason}; the agent models run eagerly (the same results to float rounding, "
             "slower)",
@@ -319,13 +346,12 @@ class AgentModels:
             return
         # Members outside `pairs` (thesis_code_compat) get zero gradients: Adam leaves them untouched.
         trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32, device=self.device)
-        closed_form = policy.all_simplex and isinstance(policy.agent_models.activation, th.nn.ReLU)
         scales = self._model_loss_scales()  # once a round, not once a step
-        if closed_form and self._compiles_model_steps():
+        if self._model_step == "compiled":
             batch, losses, logits = self._compiled_model_round(trained, scales)
-        else:  # the reference: one step at a time, torch's optimizer
+        else:  # one step at a time, torch's optimizer
             for batch in self._sample_model_batches():
-                if closed_form:
+                if self._model_step == "closed_form":
                     losses, logits = self._agent_model_grads(batch, trained, scales)
                 else:
                     losses, logits = self._agent_model_losses(batch)

@@ -31,7 +31,7 @@ from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm, positive_fl
 from sb3_marl.common.stacked import StackedMLP
 from sb3_marl.common.utils import flush_denormals, keep_freed_memory
 from sb3_marl.maddpg import thesis_code
-from sb3_marl.maddpg.agent_models import AgentModels, adam_options_unsupported
+from sb3_marl.maddpg.agent_models import AgentModels
 from sb3_marl.maddpg.policies import CRITIC_INPUTS, MADDPGPolicy, MlpPolicy
 
 
@@ -436,22 +436,20 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         )
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
         self.policy = self.policy.to(self.device)
-        if self.compile_agent_models and self.policy.agent_models is not None:
-            if self.device.type != "cpu":
-                self._run_eagerly(f"the step compiles on the CPU only (device {self.device})")
-            elif not (self.policy.all_simplex and isinstance(self.policy.agent_models.activation, th.nn.ReLU)):
-                self._run_eagerly("only the closed-form step (every action a simplex, ReLU networks) compiles")
-            elif (reason := adam_options_unsupported(self.policy.model_optimizer)) is not None:
-                self._run_eagerly(reason)
-            elif callable(self.model_learning_rate):
-                self._run_eagerly("the agent models' learning rate is a schedule (the compiled step takes a constant)")
+        self._choose_model_step()
         self.train_freq = TrainFreq(
             int(self.train_freq if isinstance(self.train_freq, int) else self.train_freq.frequency),
             TrainFrequencyUnit.STEP,
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "observation_model", "_last_model_step", "_compile_fallback"]
+        return [
+            *super()._excluded_save_params(),
+            "observation_model",
+            "_last_model_step",
+            "_compile_fallback",
+            "_model_step",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         names = ["policy", "policy.actor_optimizer", "policy.critic_optimizer"]
