@@ -71,7 +71,10 @@ def test_a_bad_own_task_is_a_message_naming_it(task, kwargs, message):
         make_parallel_env(task, **kwargs)
 
 
-def test_register_task_refuses_built_in_names_and_factories_of_other_things():
+def test_register_task_refuses_built_in_names_and_factories_of_other_things(monkeypatch):
+    from sb3_marl.envs import registry
+
+    monkeypatch.setattr(registry, "_REGISTERED", dict(registry._REGISTERED))  # the test's task leaves with it
     with pytest.raises(ValueError, match="built-in task"):
         register_task("spread", lambda: None)
     with pytest.raises(ValueError, match="without '/' or ':'"):
