@@ -14,7 +14,6 @@ buffer). Writes ``benchmarks/results/checkpoint_size.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pickle
 import shutil
@@ -23,7 +22,7 @@ import tempfile
 import time
 
 import numpy as np
-from machine_info import code_commit, machine
+from machine_info import atomic_write_json, code_commit, machine
 
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.config import ALGOS, default_config_file, task_hyperparams
@@ -127,10 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine(),
         "rows": rows,
     }
-    tmp = os.path.join(RESULTS, "checkpoint_size.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(tmp, os.path.join(RESULTS, "checkpoint_size.json"))
+    atomic_write_json(os.path.join(RESULTS, "checkpoint_size.json"), out)
     return 0
 
 

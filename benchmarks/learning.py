@@ -24,18 +24,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-from machine_info import machine_line
+from machine_info import atomic_write_json, machine_line
 
 from sb3_marl.common.observation_model import validate_noise
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-
-
-def atomic_write_json(path: str, data: Any) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(tmp, path)
 
 
 def evaluate(model: Any, task: str, n_episodes: int, seed: int) -> tuple[float, float]:

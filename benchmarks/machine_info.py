@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -56,3 +57,11 @@ def code_commit() -> str | None:
         return None
     changed = git("status", "--porcelain", "--", "sb3_marl", "benchmarks/*.py").stdout.strip() != ""
     return head.stdout.strip() + ("+changes" if changed else "")
+
+
+def atomic_write_json(path: str, data: Any) -> None:
+    """A results file written whole or not at all (a run cut short leaves the previous one)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)

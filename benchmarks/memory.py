@@ -10,13 +10,13 @@ arrays and the growth of the process's resident memory. Writes benchmarks/result
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
 import sys
 
 import numpy as np
+from machine_info import atomic_write_json
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.common.observation_model import OtherAgentsObservationModel
@@ -76,10 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
     os.makedirs(RESULTS, exist_ok=True)
-    tmp = os.path.join(RESULTS, "memory.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(rows, f, indent=1)
-    os.replace(tmp, os.path.join(RESULTS, "memory.json"))
+    atomic_write_json(os.path.join(RESULTS, "memory.json"), rows)
     return 0
 
 

@@ -17,7 +17,7 @@ import yaml
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_marl import MADDPG, RecMADDPG
-from sb3_marl.zoo import enjoy, train
+from sb3_marl.zoo import cli, enjoy, train
 from sb3_marl.zoo.config import (
     ConfigError,
     default_config_file,
@@ -582,7 +582,7 @@ def test_a_bad_env_wrapper_exits_2_naming_it_and_writes_nothing(tmp_path, capsys
 
 
 def test_long_runs_compile_the_agent_model_step_short_ones_do_not(tmp_path):
-    parser = train.build_parser()
+    parser = cli.build_parser()
     for n, expected in ((20_000, False), (299_999, False), (300_000, True), (1_500_000, True)):
         args = parser.parse_args(["--task", "spread", "-n", str(n), "-f", str(tmp_path)])
         assert train.resolve_run(args, parser)["hyperparams"]["compile_agent_models"] is expected

@@ -218,6 +218,16 @@ def unknown_task_line(task: str) -> str:
     )
 
 
+def task_problem(task: str, gym_packages: list[str]) -> str | None:
+    """What is wrong with a task name, None when nothing: once ``--gym-packages`` are imported, checked against the
+    registry they filled; without them, without importing the tasks."""
+    if gym_packages:
+        from sb3_marl.envs import is_known_task, unknown_task_message
+
+        return None if is_known_task(task) else unknown_task_message(task)
+    return None if plausible_task(task, []) else unknown_task_line(task)
+
+
 def check_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     """The checks that need no heavy import; a UserError (or ``parser.error``) names the bad value."""
     if args.resume is None and args.task is None:

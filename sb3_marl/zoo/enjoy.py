@@ -19,9 +19,8 @@ from sb3_marl.zoo.cli import (
     UserError,
     check_can_write_in,
     import_gym_packages,
-    plausible_task,
     task_folder_name,
-    unknown_task_line,
+    task_problem,
 )
 
 
@@ -55,13 +54,9 @@ def find_run(args: argparse.Namespace) -> str:
     if args.task is None:
         raise UserError("give --task (with --algo, --exp-id) or --folder RUN_DIR")
     import_gym_packages(args.gym_packages)
-    if args.gym_packages:  # they filled the registry
-        from sb3_marl.envs import is_known_task, unknown_task_message
-
-        if not is_known_task(args.task):
-            raise UserError(unknown_task_message(args.task))
-    elif not plausible_task(args.task, []):
-        raise UserError(unknown_task_line(args.task))
+    problem = task_problem(args.task, args.gym_packages)
+    if problem is not None:
+        raise UserError(problem)
     folder, task = os.path.join(args.log_folder, args.algo), task_folder_name(args.task)
     ids = sorted(
         int(name.rpartition("_")[2])

@@ -40,9 +40,8 @@ from sb3_marl.zoo.cli import (
     RUN_FILE,
     UserError,
     import_gym_packages,
-    plausible_task,
     task_folder_name,
-    unknown_task_line,
+    task_problem,
 )
 
 RESULTS_FILE = "sweep_results.csv"
@@ -316,24 +315,14 @@ def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]
     return normalised(data)
 
 
-def task_problem(gym_packages: list[str]) -> Any:
-    """What is wrong with a task name (None: nothing): without ``--gym-packages`` checked without importing the
-    tasks; with them, against the registry they filled."""
-    if gym_packages:
-        from sb3_marl.envs import is_known_task, unknown_task_message
-
-        return lambda task: None if is_known_task(task) else unknown_task_message(task)
-    return lambda task: None if plausible_task(task, []) else unknown_task_line(task)
-
-
-def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser, problem: Any = None) -> list[Cell]:
-    """The cells of one grid (flags or one group of a grid file), checked (``problem``: :func:`task_problem`)."""
-    problem = problem or task_problem([])
+def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser, gym_packages: list[str] = ()) -> list[Cell]:
+    """The cells of one grid (flags or one group of a grid file), checked (``gym_packages``: imported already)."""
     tasks = parse_list(spec.tasks, str, "--tasks", parser)
     algos = parse_list(spec.algos, str, "--algos", parser)
     for task in tasks:
-        if problem(task) is not None:
-            parser.error(problem(task))
+        problem = task_problem(task, list(gym_packages))
+        if problem is not None:
+            parser.error(problem)
     for algo in algos:
         if algo not in ALGO_NAMES:
             parser.error(f"unknown algo {algo!r}; accepted: {', '.join(ALGO_NAMES)}")
@@ -387,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
             args.workers = min(args.workers, local_gpu_workers(args.gpus_per_run, parser))
     cells, seen = [], set()
     for spec in specs:
-        for cell in cells_of(spec, parser, task_problem(args.gym_packages)):
+        for cell in cells_of(spec, parser, args.gym_packages):
             if (cell.algo, cell.name) not in seen:  # a cell in two groups runs once
                 seen.add((cell.algo, cell.name))
                 cells.append(cell)

@@ -41,10 +41,9 @@ from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.cli import (
     RUN_FILE,
     UserError,
-    build_parser,
-    check_arguments,
     check_writable_folder,
     import_gym_packages,
+    main,  # the zoo's entry point (parses, checks, then run_command); train.main stays importable
     task_folder_name,
 )
 from sb3_marl.zoo.config import (
@@ -387,8 +386,6 @@ def default_threads(algo: str) -> int:
 
 
 def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
-    if args.threads is not None and args.threads < 1:
-        raise UserError(f"--threads must be >= 1, got {args.threads}")
     check_device(args.device)
     if args.threads is not None:
         th.set_num_threads(args.threads)
@@ -577,18 +574,6 @@ def run_command(args: argparse.Namespace, parser: argparse.ArgumentParser, argv:
     except (UserError, ConfigError, ckpt.CheckpointWriteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_arguments(args, parser)
-    except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return run_command(args, parser, argv)
 
 
 if __name__ == "__main__":
