@@ -1034,3 +1034,13 @@ def test_env_wrapper_errors_name_the_entry():
         make_vec_env("spread", env_wrapper={"supersuit.frame_stack_v1": {"stack_size": -1}})
     with pytest.raises(TypeError, match="returned str, not a PettingZoo ParallelEnv"):
         make_vec_env("spread", env_wrapper="builtins.str")
+
+
+def test_agent_specs_pickled_under_their_old_module_still_load():
+    """Models and replay buffers saved before the agent spec moved to sb3_marl.envs name sb3_marl.common.agents."""
+    import pickle
+
+    spec = get_agent_spec(make_vec_env("spread", 1))
+    saved_before_the_move = pickle.dumps(spec, protocol=0).replace(b"sb3_marl.envs.agents", b"sb3_marl.common.agents")
+    assert b"sb3_marl.common.agents" in saved_before_the_move
+    assert pickle.loads(saved_before_the_move) == spec

@@ -275,6 +275,23 @@ def test_all_agent_models_train_and_improve():
     )
 
 
+@pytest.mark.parametrize("algo, policy", [(MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")])
+def test_the_semantics_object_is_chosen_once_and_survives_save_and_load(algo, policy, tmp_path):
+    from sb3_marl.maddpg.semantics import ThesisCode, ThesisText
+    from sb3_marl.rec_maddpg.semantics import RecThesisCode, RecThesisText
+
+    text, code = (ThesisText, ThesisCode) if algo is MADDPG else (RecThesisText, RecThesisCode)
+    for compat, kind in ((False, text), (True, code)):
+        model = algo(policy, "spread", n_envs=1, thesis_code_compat=compat, seed=0)
+        assert type(model.semantics) is kind
+        assert model.get_env().thesis_code is compat  # the tasks follow the same object
+        model.save(tmp_path / "m")
+        loaded = algo.load(tmp_path / "m", env="spread")
+        assert type(loaded.semantics) is kind and loaded.get_env().thesis_code is compat
+    with pytest.raises(ValueError, match="thesis_code_compat must be True or False, got 'yes'"):
+        algo(policy, "spread", n_envs=1, thesis_code_compat="yes")
+
+
 def test_thesis_code_compat_trains_only_the_first_model():
     model = small_model("spread", use_agent_models=True, thesis_code_compat=True, learning_starts=0)
     assert model._model_pairs() == [(0, 1), (1, 0), (2, 0)]

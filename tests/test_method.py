@@ -417,7 +417,7 @@ def test_compat_samples_transitions_as_the_thesis_code():
     want = thesis_code_probabilities(lengths)
     np.testing.assert_allclose(freq, want, atol=5 * np.sqrt(want.max() / n))
     # the text (default): every stored transition equally likely
-    model.thesis_code_compat = False
+    model.semantics = MADDPG.make_semantics(False)
     freq = frequencies(model._sample_batch(n), len(lengths))
     uniform = np.zeros((len(lengths), 25))
     for k, length in enumerate(lengths):

@@ -333,30 +333,6 @@ class MultiAgentReplayBuffer(BaseBuffer):
         """Uniform transitions (with replacement), each agent's view (MADDPG)."""
         return self.transitions(*self._transition_coords(batch_size))
 
-    def _episode_then_step(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The thesis code's step of each episode: ``randint(max_episode_steps) % length``."""
-        steps = self.rng.integers(0, self.max_episode_steps, size=len(rows)) % self.lengths[rows]
-        return rows, steps
-
-    def sample_by_episode(self, batch_size: int) -> MultiAgentSamples:
-        """Transitions as the thesis code draws them: a stored episode uniformly, then one of its steps
-        (:meth:`_episode_then_step`). Steps of short (successful) episodes and early steps are drawn more often
-        than under :meth:`sample` (``thesis_code_compat``)."""
-        stored = np.flatnonzero(self.lengths > 0)
-        if len(stored) == 0:
-            raise RuntimeError("cannot sample from an empty replay buffer")
-        return self.transitions(*self._episode_then_step(stored[self.rng.integers(0, len(stored), size=batch_size)]))
-
-    def sample_recent_by_episode(self, batch_size: int, n_episodes: int) -> MultiAgentSamples:
-        """Transitions of the most recent ``n_episodes`` episodes as the thesis code draws them: an episode
-        uniformly among them, then one of its steps (agent-model training under ``thesis_code_compat``)."""
-        # rows in allocation order, newest first: the running episodes' rows, then the finished ones before them
-        back = (self.pos - 1 - np.arange(min(int(n_episodes), self.n_episodes))) % self.n_episodes
-        recent = back[self.lengths[back] > 0]
-        if len(recent) == 0:
-            raise RuntimeError("cannot sample from an empty replay buffer")
-        return self.transitions(*self._episode_then_step(recent[self.rng.integers(0, len(recent), size=batch_size)]))
-
     def recent_coords(self, batch_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
         """(row, step) of transitions drawn uniformly from the most recent ``window`` stored ones."""
         reach = min(int(window), self.recent_window, self.n_added)

@@ -259,8 +259,13 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         return callback
 
     def _thesis_code_tasks(self) -> bool:
-        """Whether a task name given as env becomes the thesis code's version of a thesis task (MADDPG: under
-        ``thesis_code_compat``)."""
+        """Whether a task name given as env becomes the thesis code's version of a thesis task (MADDPG: its
+        semantics say)."""
+        return False
+
+    @classmethod
+    def thesis_code_tasks_of(cls, data: dict[str, Any]) -> bool:
+        """:meth:`_thesis_code_tasks` of a model saved with the parameters ``data``."""
         return False
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
@@ -288,7 +293,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         check_saved_algorithm(cls, data.get("policy_class"), path)
         if isinstance(env, str):
             n_envs = int(data.get("n_envs") or cls.default_n_envs)
-            env = cls._wrap_env(env, n_envs=n_envs, thesis_code=bool(data.get("thesis_code_compat", False)))
+            env = cls._wrap_env(env, n_envs=n_envs, thesis_code=cls.thesis_code_tasks_of(data))
         model = super().load(path, env=env, **kwargs)
         model._set_optimizer_learning_rates()  # a loaded optimizer state brings the saved rate
         return model

@@ -349,11 +349,13 @@ class SegmentedSimplex:
         flat.index_add_(-1, self.source, segments.reshape(*lead, -1))
         return flat[..., :-1].reshape(*lead, self.n_members, self.width).movedim(-2, 0)
 
-    def _density_terms(
-        self, logits: th.Tensor, values: th.Tensor, temperature: float, eps: float
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-        """Per sub-space: the Gumbel-Softmax log density ``(..., S)``, the categorical entropy ``(..., S)``,
-        ``log pi`` ``(..., S, K)`` and ``w = softmax(log pi - T log y)`` ``(..., S, K)``."""
+    def density_terms(
+        self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """Per sub-space of stacked ``logits`` ``(G, ..., D_max)`` and the concatenated ``values`` ``(..., sum D_g)``:
+        the Gumbel-Softmax log density of the values (:func:`sb3_marl.common.distributions.relaxed_log_prob`)
+        ``(..., S)``, the categorical entropy of softmax(logits) ``(..., S)``, ``log pi``, ``pi = softmax(logits)``
+        and ``w = softmax(log pi - T log y)`` ``(..., S, K)``, all from one log-softmax."""
         valid, k = self.valid, self.sizes
         log_pi = _log_softmax(self.gather(logits))
         log_y = th.log(self.gather_values(values).clamp_min(eps))  # 0 in the padding
@@ -364,51 +366,16 @@ class SegmentedSimplex:
         e = _exp(shifted - top)
         total = e.sum(-1, keepdim=True)
         log_prob = const + body - k * (total.log() + top).squeeze(-1)
-        entropy = -(_exp(log_pi) * log_pi * valid).sum(-1)
-        return log_prob, entropy, log_pi, e / total
+        pi = _exp(log_pi)
+        entropy = -(pi * log_pi * valid).sum(-1)
+        return log_prob, entropy, log_pi, pi, e / total
 
     def log_prob_and_entropy(
         self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
     ) -> tuple[th.Tensor, th.Tensor]:
-        """Per sub-space ``(..., S)``: the Gumbel-Softmax log density of ``values`` (concatenated, ``(..., sum D_g)``)
-        under stacked ``logits`` (see :func:`sb3_marl.common.distributions.relaxed_log_prob`), and the entropy of the
-        categorical softmax(logits) (the agent-model loss, eq 2.27 / 3.7, from one log-softmax)."""
-        log_prob, entropy, _, _ = self._density_terms(logits, values, temperature, eps)
+        """The log density and the entropy of :meth:`density_terms`, per sub-space ``(..., S)``."""
+        log_prob, entropy, _, _, _ = self.density_terms(logits, values, temperature, eps)
         return log_prob, entropy
-
-    def model_loss_and_grad(
-        self,
-        logits: th.Tensor,
-        values: th.Tensor,
-        entropy_coef: float,
-        temperature: float = 1.0,
-        member_weights: th.Tensor | None = None,
-        eps: float = 1e-8,
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """Each member's agent-model loss (eq 2.27 / 3.7) ``L_g = -mean(log p(values) + coef * H)`` and the
-        gradient of ``sum_g weight_g L_g`` with respect to the stacked logits, in closed form (no autograd).
-
-        Per sub-space of ``k`` entries, with ``pi = softmax(z)`` and ``w = softmax(log pi - T log y)``::
-
-            d log p / d z = 1 - k w          d H / d z = -pi (log pi + H)
-
-        (the ``log_softmax`` term of the first drops out: ``sum(1 - k w) = 0``).
-
-        :param logits: stacked ``(G, ..., D_max)``
-        :param values: the observed actions, concatenated ``(..., sum D_g)``
-        :param entropy_coef: ``coef``
-        :param temperature: ``T`` of the density
-        :param member_weights: ``(G,)`` factors of the members' losses in the gradient (default all 1)
-        :return: the losses ``(G,)`` and the gradient ``(G, ..., D_max)``
-        """
-        log_prob, entropy, log_pi, w = self._density_terms(logits, values, temperature, eps)
-        losses = -self.per_member(log_prob + entropy_coef * entropy).reshape(self.n_members, -1).mean(1)
-        scale = self.valid / log_prob[..., 0].numel()  # the mean over the batch
-        if member_weights is not None:
-            scale = scale * member_weights[self.member_of].unsqueeze(-1)
-        pi = _exp(log_pi)
-        grad = (self.sizes.unsqueeze(-1) * w - 1.0 + entropy_coef * pi * (log_pi + entropy.unsqueeze(-1))) * scale
-        return losses, self.ungather(grad)
 
     def entropy(self, logits: th.Tensor) -> th.Tensor:
         """Categorical entropy of softmax(logits) per sub-space ``(..., S)``."""

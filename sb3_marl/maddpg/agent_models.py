@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_marl.common.buffers import MultiAgentSamples, batch_of, join_batches
+from sb3_marl.common.buffers import MultiAgentSamples, batch_of
 from sb3_marl.common.distributions import (
     argmax_agreement_split,
     categorical_entropy_split,
@@ -33,7 +33,38 @@ from sb3_marl.common.distributions import (
 )
 from sb3_marl.common.stacked import SegmentedSimplex, StackedMLP
 from sb3_marl.envs.agents import BOX
-from sb3_marl.maddpg import thesis_code
+
+
+def agent_model_loss_and_grad(
+    layout: SegmentedSimplex,
+    logits: th.Tensor,
+    targets: th.Tensor,
+    entropy_coef: float,
+    temperature: float,
+    member_weights: th.Tensor,
+) -> tuple[th.Tensor, th.Tensor]:
+    """Eq 2.27 / 3.7 for every agent model g = (i, j) at once, ``L_g = -mean_b [log p_g(a_j | o_j) + lambda H(p_g)]``
+    (``p_g``: the Gumbel-Softmax density of temperature ``T`` of agent i's model of j; ``a_j``, ``o_j`` as agent i
+    observes them), and the gradient of ``sum_g member_weights_g L_g`` with respect to the logits in closed form.
+    Per sub-space of ``k`` entries, with ``pi = softmax(z)`` and ``w = softmax(log pi - T log a_j)``::
+
+        d log p / d z = 1 - k w          d H / d z = -pi (log pi + H)
+
+    (the ``log_softmax`` term of the first drops out: ``sum(1 - k w) = 0``). Autograd's gradient of
+    :meth:`AgentModels._agent_model_losses` is its reference (tested equal).
+
+    :param layout: the models' action sub-spaces
+    :param logits: stacked ``(G, B, D_max)``
+    :param targets: the observed actions, concatenated ``(B, sum D_g)``
+    :param member_weights: ``(G,)`` factor of each model's loss in the gradient
+    :return: the losses ``(G,)`` and the gradient ``(G, B, D_max)``
+    """
+    log_prob, entropy, log_pi, pi, w = layout.density_terms(logits, targets, temperature)
+    losses = -layout.per_member(log_prob + entropy_coef * entropy).reshape(layout.n_members, -1).mean(1)
+    # dL_g/dz = -(d log p/dz + lambda dH/dz) / B, per valid entry and weighted by its model's factor
+    scale = layout.valid / log_prob[..., 0].numel() * member_weights[layout.member_of].unsqueeze(-1)
+    grad = (layout.sizes.unsqueeze(-1) * w - 1.0 + entropy_coef * pi * (log_pi + entropy.unsqueeze(-1))) * scale
+    return losses, layout.ungather(grad)
 
 
 def closed_form_model_step(
@@ -55,9 +86,7 @@ def closed_form_model_step(
     :param member_weights: ``(pairs,)`` factor of each model's loss in the gradient
     """
     logits, inputs = models.forward_keeping_inputs(model_obs)
-    losses, grad = layout.model_loss_and_grad(
-        logits, targets, entropy_coef, temperature=temperature, member_weights=member_weights
-    )
+    losses, grad = agent_model_loss_and_grad(layout, logits, targets, entropy_coef, temperature, member_weights)
     return losses, logits, models.relu_grads(inputs, grad)
 
 
@@ -151,37 +180,27 @@ class AgentModels:
     ``model_*`` hyperparameters)."""
 
     def _model_pairs(self) -> list[tuple[int, int]]:
-        n = self.agent_spec.n_agents
-        pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
-        return thesis_code.model_pairs(pairs) if self.thesis_code_compat else pairs
+        """The agent models (i, j) that learn (the semantics' choice)."""
+        return self.semantics.model_pairs(self.agent_spec.n_agents)
 
     def _sample_model_batch(self) -> MultiAgentSamples:
-        """Recent transitions, each agent's view (agent-model training): uniform over the last ``model_window``
-        transitions; the thesis code: an episode of the last ``model_window`` uniformly, then a step of it."""
-        if self.thesis_code_compat:
-            return thesis_code.sample_recent_model_batch(self.replay_buffer, self.model_batch_size, self.model_window)
-        return self.replay_buffer.sample_recent(self.model_batch_size, self.model_window)
+        """Recent transitions, each agent's view (agent-model training), as the semantics draw them."""
+        return self.semantics.sample_model_batch(self.replay_buffer, self.model_batch_size, self.model_window)
 
     def _sample_model_batches(self) -> list[MultiAgentSamples]:
-        """The ``model_gradient_steps`` batches of a round, drawn before its first step (the same draws as
-        :meth:`_sample_model_batch` before each step: the steps themselves draw nothing), at once where the
-        sampler allows."""
-        if self.thesis_code_compat:
-            return [self._sample_model_batch() for _ in range(self.model_gradient_steps)]
-        return self.replay_buffer.sample_recent_batches(
-            self.model_gradient_steps, self.model_batch_size, self.model_window
+        """The ``model_gradient_steps`` batches of a round, drawn before its first step."""
+        return self.semantics.sample_model_batches(
+            self.replay_buffer, self.model_gradient_steps, self.model_batch_size, self.model_window
         )
 
     @property
     def _model_temperature(self) -> float:
-        """Temperature of the agent-model density: that of the exploration samples the model learns from; the
-        thesis code always used 1 (equal in the thesis's settings, where both are 1)."""
-        return thesis_code.MODEL_TEMPERATURE if self.thesis_code_compat else self.gumbel_temperature
+        """Temperature of the agent-model density (the semantics' choice)."""
+        return self.semantics.model_temperature(self.gumbel_temperature)
 
     def _model_loss_scale(self, j: int) -> float:
-        """Factor of the loss of a model of agent j: the sum over its action sub-spaces (1), or the thesis code's
-        mean over them (``1 / sub-spaces`` under ``thesis_code_compat``)."""
-        return thesis_code.model_loss_scale(self.agent_spec, j) if self.thesis_code_compat else 1.0
+        """Factor of the loss of a model of agent j (the semantics' choice)."""
+        return self.semantics.model_loss_scale(self.agent_spec, j)
 
     def _agent_model_loss(
         self, i: int, j: int, obs_view: th.Tensor, act_view: th.Tensor
@@ -275,10 +294,8 @@ class AgentModels:
 
     def _sample_model_round(self) -> MultiAgentSamples:
         """:meth:`_sample_model_batches` as one batch (batch k: entries ``k * model_batch_size`` on)."""
-        if self.thesis_code_compat:
-            return join_batches(self._sample_model_batches())
-        return self.replay_buffer.sample_recent_round(
-            self.model_gradient_steps, self.model_batch_size, self.model_window
+        return self.semantics.sample_model_round(
+            self.replay_buffer, self.model_gradient_steps, self.model_batch_size, self.model_window
         )
 
     def _adam_state(self, param: th.Tensor) -> AdamState:

@@ -15,7 +15,6 @@ once; ``tests/test_method.py`` checks every one against a plain per-agent loop.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -30,9 +29,9 @@ from sb3_marl.common.observation_model import OtherAgentsObservationModel, valid
 from sb3_marl.common.off_policy import MultiAgentOffPolicyAlgorithm, positive_float, positive_int
 from sb3_marl.common.stacked import StackedMLP
 from sb3_marl.common.utils import flush_denormals, keep_freed_memory
-from sb3_marl.maddpg import thesis_code
 from sb3_marl.maddpg.agent_models import AgentModels
 from sb3_marl.maddpg.policies import CRITIC_INPUTS, MADDPGPolicy, MlpPolicy
+from sb3_marl.maddpg.semantics import ThesisCode, ThesisText
 
 
 class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
@@ -92,6 +91,9 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "Mlp": MlpPolicy}
     policy: MADDPGPolicy
     replay_buffer: MultiAgentReplayBuffer
+    #: the thesis text's and the thesis code's semantics (``thesis_code_compat``), :mod:`sb3_marl.maddpg.semantics`
+    semantics_classes: ClassVar[tuple[type[ThesisText], type[ThesisText]]] = (ThesisText, ThesisCode)
+    semantics: ThesisText
 
     def __init__(
         self,
@@ -163,6 +165,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         self.model_window = model_window
         self.model_entropy_coef = model_entropy_coef
         self.thesis_code_compat = thesis_code_compat
+        self.semantics = self.make_semantics(thesis_code_compat)
         self.fast_cpu = bool(fast_cpu)
         if not isinstance(compile_agent_models, bool):
             raise ValueError(f"compile_agent_models must be True or False, got {compile_agent_models!r}")
@@ -207,11 +210,22 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             if callable(getattr(self, name)) and getattr(self, "_logger", None) is not None:
                 self.logger.record(f"train/{name}", lr)
 
-    def _thesis_code_tasks(self) -> bool:
-        # the thesis code's semantics include its tasks: a task name given as env is built as the code's fork has it
-        return bool(self.thesis_code_compat)
+    @classmethod
+    def make_semantics(cls, thesis_code_compat: bool) -> ThesisText:
+        """The object that holds every choice where the thesis text and the thesis code differ."""
+        if not isinstance(thesis_code_compat, (bool, np.bool_)):
+            raise ValueError(f"thesis_code_compat must be True or False, got {thesis_code_compat!r}")
+        text, code = cls.semantics_classes
+        return code() if thesis_code_compat else text()
 
-    # -- the update: Algorithm 2 (Algorithm 3 for Rec-MADDPG), all agents at once ----------------------------
+    def _thesis_code_tasks(self) -> bool:
+        return self.semantics.thesis_code_tasks
+
+    @classmethod
+    def thesis_code_tasks_of(cls, data: dict[str, Any]) -> bool:
+        return cls.make_semantics(bool(data.get("thesis_code_compat", False))).thesis_code_tasks
+
+    # -- the update: Algorithm 2, all agents at once (their tensors carry the agents on the first axis) -------
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` update rounds of all agents: the agent models (Algorithm 4), then on one batch each
         agent's critic (eq 2.25) and actor (eq 2.24), then Polyak averaging of every target network."""
@@ -225,11 +239,9 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             if self.use_agent_models:
                 self._train_agent_models()
             batch = self._sample_batch(batch_size)
-            # Algorithm 2/3 order: critic, then actor (the thesis code: actor first, thesis_code item 1).
-            if self.thesis_code_compat:
-                results = {**self._actor_step(batch), **self._critic_step(batch)}
-            else:
-                results = {**self._critic_step(batch), **self._actor_step(batch)}
+            results: dict[str, th.Tensor] = {}
+            for update_step in self.semantics.update_order(self._critic_step, self._actor_step):
+                results.update(update_step(batch))
             polyak_update(policy.critics.parameters(), policy.critics_target.parameters(), self.tau)
             polyak_update(policy.actors.parameters(), policy.actors_target.parameters(), self.tau)
             per_round.append(th.stack([results[key].detach() for key in ("critic_loss", "actor_loss", "q_mean")]))
@@ -241,7 +253,65 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
                 for k, key in enumerate(("critic_loss", "actor_loss", "q_mean")):
                     self.logger.record(f"train/{name}/{key}", float(np.mean(values[:, k, i])))
 
-    def _critic_step(self, batch: MultiAgentSamples) -> dict[str, Any]:
+    def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
+        """Eq 2.26 / 2.28: ``y_i = r_i + gamma (1 - d) Q'_i(o', a')`` for every agent i, in agent i's view.
+
+        :return: ``(n, B, 1)``
+        """
+        policy = self.policy
+        with th.no_grad():
+            next_actions = self._target_actions(batch)  # a' (eq 2.26 / 2.28)
+            q_next = policy.critics_target(policy.critic_inputs_all(batch.next_obs, next_actions))  # Q'_i(o', a')
+            rewards = batch.rewards.movedim(-1, 0).unsqueeze(-1)  # r_i: each agent's own reward
+            return rewards + self.gamma * (1.0 - batch.terminated) * q_next
+
+    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Eq 2.25: ``mean (y_i - Q_i(o, a))^2``, summed over agents (each critic's gradient comes only from its own
+        term).
+
+        :return: the total, and per agent the loss and the mean Q ``(n,)``
+        """
+        policy = self.policy
+        targets = self.critic_targets(batch)
+        q = policy.critics(policy.critic_inputs_all(batch.obs, batch.actions))  # Q_i(o, a), agent i's view of o, a
+        losses = self._batch_mean((q - targets) ** 2, batch, "critic")
+        return losses.sum(), losses, self._batch_mean(q.detach(), batch)
+
+    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
+        """Eq 2.24 as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits_i^2)``, ``a_-i`` from agent i's view.
+
+        :return: the total and per agent the loss ``(n,)``
+        """
+        policy = self.policy
+        logits = policy.actor_logits(batch.obs)  # mu_i(o_i), with gradient
+        own_replaced = policy.with_own_actions(batch.actions, policy.joint_actions(logits))  # (a_-i, mu_i(o_i))
+        q = policy.critics(policy.critic_inputs_all(batch.obs, own_replaced))
+        regularizer = policy.logit_sq_mean(logits)
+        losses = -self._batch_mean(q, batch, "actor_q") + self.actor_logit_reg * self._batch_mean(
+            regularizer, batch, "actor_reg"
+        )
+        return losses.sum(), losses
+
+    def _target_actions(self, batch: MultiAgentSamples) -> th.Tensor:
+        """The joint next action ``a'`` in every agent i's view (eq 2.26 / 2.28; 3.3): ``a'_i = mu'_i(o'_i)``, and for
+        every other agent j i's model of j (with agent models) or j's target actor, on agent i's view of ``o'_j``;
+        softmax probabilities (deterministic), as in the thesis code.
+
+        :return: ``(n, ..., joint_action)``
+        """
+        policy = self.policy
+        if self.use_agent_models and policy.agent_models is not None:
+            own = policy.target_actor_logits(batch.obs, batch.next_obs)  # mu'_i(o'_i)
+            modelled = policy.agent_models(policy.model_obs(batch.next_obs))  # i's model of j on i's view of o'_j
+            return policy.joint_actions(policy.view_logits(own, modelled))
+        if self.observation_model.obs_noise:  # mu'_j on agent i's view of o'_j, for every (j, i)
+            return policy.joint_actions(policy.target_actor_logits(batch.obs, batch.next_obs, every_view=True))
+        # every view holds the exact observations: each target actor once, its action the same in all views
+        own = policy.target_actor_logits(batch.obs, batch.next_obs)
+        return policy.joint_actions(own).unsqueeze(0).expand(self.agent_spec.n_agents, *batch.next_obs.shape[1:-1], -1)
+
+    def _critic_step(self, batch: MultiAgentSamples) -> dict[str, th.Tensor]:
+        """One Adam step of every critic on :meth:`critic_loss`."""
         policy = self.policy
         total, losses, q_values = self.critic_loss(batch)
         policy.critic_optimizer.zero_grad()
@@ -250,7 +320,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         policy.critic_optimizer.step()
         return {"critic_loss": losses, "q_mean": q_values}
 
-    def _actor_step(self, batch: MultiAgentSamples) -> dict[str, Any]:
+    def _actor_step(self, batch: MultiAgentSamples) -> dict[str, th.Tensor]:
+        """One Adam step of every actor on :meth:`actor_loss`."""
         policy = self.policy
         # The actor loss differentiates through the critics but must not leave gradients in them; freezing
         # their parameters also skips computing those gradients (a third of the backward pass).
@@ -265,109 +336,18 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         policy.actor_optimizer.step()
         return {"actor_loss": losses}
 
-    def critic_targets(self, batch: MultiAgentSamples) -> th.Tensor:
-        """``y_i = r_i + gamma (1 - terminated) Q'_i(o', a')`` for every agent i (eq 2.26 / 2.28; 3.3).
-
-        :return: ``(n, ..., 1)``
-        """
-        policy = self.policy
-        with th.no_grad():
-            next_actions = self._target_actions(batch)
-            q_next = self._target_q_next(batch, policy.critic_inputs_all(batch.next_obs, next_actions))
-            rewards = batch.rewards.movedim(-1, 0).unsqueeze(-1)  # each agent's own reward
-            return rewards + self.gamma * (1.0 - batch.terminated) * q_next
-
-    def _target_actions(self, batch: MultiAgentSamples) -> th.Tensor:
-        """Every agent's joint next action (eq 2.26 / 2.28): its own target actor on its own next observation,
-        and for every other agent j its model of j (with agent models) or j's target actor, both on agent i's view
-        of o_j; softmax probabilities (deterministic), as in the thesis code.
-
-        :param batch: its ``next_obs`` ``(n, ..., joint_obs)``, agent i's view first
-        :return: ``(n, ..., joint_action)``
-        """
-        policy = self.policy
-        n = self.agent_spec.n_agents
-        next_obs_views = batch.next_obs
-        if self.use_agent_models and policy.agent_models is not None:
-            # own target actor on its own observation, the models for the others: (n_j, n_i, ..., act_max)
-            own = self._target_actor_logits(batch, policy.own_obs)
-            models = policy.agent_models(policy.model_obs(next_obs_views))
-            logits = own.new_empty((n, *own.shape))
-            logits[policy._own_index, policy._own_index] = own
-            logits[policy._model_agent, policy._model_view] = models
-        elif self.observation_model.obs_noise:
-            # target actor j on view i's o_j for every (j, i)
-            logits = self._target_actor_logits(batch, policy.all_views_obs)
-        else:
-            # every view holds the exact observations: each target actor once, its action the same in all views
-            own = self._target_actor_logits(batch, policy.own_obs)
-            return policy.joint_actions(own).unsqueeze(0).expand(n, *next_obs_views.shape[1:-1], -1)
-        return policy.joint_actions(logits)
-
-    def _target_actor_logits(
-        self, batch: MultiAgentSamples, actor_inputs: Callable[[th.Tensor], th.Tensor]
-    ) -> th.Tensor:
-        """The target actors' logits at the next steps, on the inputs ``actor_inputs`` picks from the views of the
-        next observations (:meth:`MADDPGPolicy.own_obs` or :meth:`MADDPGPolicy.all_views_obs`)."""
-        return self.policy.actors_target(actor_inputs(batch.next_obs))
-
-    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """Eq 2.25 (3.4-3.5), summed over agents (each critic's gradient comes only from its own term).
-
-        :return: the total, and per agent the loss and the mean Q ``(n,)``
-        """
-        targets = self.critic_targets(batch)
-        q = self._q_stored(batch, self.policy.critic_inputs_all(batch.obs, batch.actions))
-        losses = self._batch_mean((q - targets) ** 2, batch, self._loss_padding("critic"))
-        return losses.sum(), losses, self._batch_mean(q.detach(), batch)
-
-    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
-        """Eq 2.24 (3.6) as a loss: ``-Q_i(o, a_-i, mu_i(o_i)) + reg * mean(logits^2)``, a_-i from agent i's view."""
-        policy = self.policy
-        logits = self._actor_logits(batch)
-        branch = policy.with_own_actions(batch.actions, policy.joint_actions(logits))
-        q = self._q_own_action(batch, policy.critic_inputs_all(batch.obs, branch))
-        losses = -self._batch_mean(q, batch, self._loss_padding("actor_q")) + self.actor_logit_reg * self._batch_mean(
-            policy.logit_sq_mean(logits), batch, self._loss_padding("actor_reg")
-        )
-        return losses.sum(), losses
-
-    # -- the networks along a batch: feedforward here; RecMADDPG runs its recurrent nets along episodes -------
-    # All agents at once: inputs and outputs carry the agents on their first axis (agent i's view).
-    def _actor_logits(self, batch: MultiAgentSamples) -> th.Tensor:
-        """Every agent's actor on its own stored observations (with gradient): ``(n, ..., act_max)``."""
-        return self.policy.actors(self.policy.own_obs(batch.obs))
-
-    def _q_stored(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
-        """``Q_i(o, a)`` of the stored data in every agent's view (``inputs`` ``(n, ..., in)``) -> ``(n, ..., 1)``."""
-        return self.policy.critics(inputs)
-
-    def _target_q_next(self, batch: MultiAgentSamples, next_inputs: th.Tensor) -> th.Tensor:
-        """``Q'_i(o', a')`` of the target critics for the critic inputs of the next steps."""
-        return self.policy.critics_target(next_inputs)
-
-    def _q_own_action(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
-        """``Q_i`` with agent i's stored action replaced by its current policy's (the actor loss)."""
-        return self.policy.critics(branch_inputs)
-
-    def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples, padding: str = "exclude") -> th.Tensor:
-        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch -> ``(n,)``. For padded episodes:
-        ``"exclude"`` averages over valid steps only; the thesis code's losses average over all steps, with the
-        padded values (``"include"``) or with them zeroed (``"zero"``)."""
+    def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples, term: str | None = None) -> th.Tensor:
+        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch -> ``(n,)``. Padded steps of episode batches
+        are excluded, except where the semantics count them in the loss ``term`` (``"critic"``, ``"actor_q"``,
+        ``"actor_reg"``): the thesis code's losses average over all steps, with the padded values (``"include"``)
+        or with them zeroed (``"zero"``)."""
         n = x.shape[0]
+        padding = "exclude" if term is None else self.semantics.loss_padding[term]
         if batch.mask is None or padding == "include":
             return x.reshape(n, -1).mean(1)
         if padding == "zero":
             return (x * batch.mask).reshape(n, -1).mean(1)
         return (x * batch.mask).reshape(n, -1).sum(1) / (batch.mask.sum() * x.shape[-1]).clamp_min(1.0)
-
-    def _loss_padding(self, term: str) -> str:
-        """How a loss term (``"critic"``, ``"actor_q"``, ``"actor_reg"``) treats padded steps: excluded, except
-        under ``thesis_code_compat`` (the thesis code's MSE over all steps of the padded batch, its masked Q
-        averaged over all steps, its logit regularizer unmasked)."""
-        if not self.thesis_code_compat:
-            return "exclude"
-        return thesis_code.LOSS_PADDING[term]
 
     def _clip(self, modules: th.nn.Module) -> None:
         """Clip each agent's gradient norm separately (each agent is its own learner)."""
@@ -383,10 +363,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
 
     # -- storage, set-up, saving ---------------------------------------------------------------------------
     def _sample_batch(self, batch_size: int) -> MultiAgentSamples:
-        """Uniform transitions (eq 2.25: o, a, r, o' ~ U(R_i)); the thesis code: an episode uniformly, then a step."""
-        if self.thesis_code_compat:
-            return thesis_code.sample_transitions(self.replay_buffer, batch_size)
-        return self.replay_buffer.sample(batch_size)
+        """The batch of an update (eq 2.25: ``o, a, r, o' ~ U(R_i)``), as the semantics draw it."""
+        return self.semantics.sample_transitions(self.replay_buffer, batch_size)
 
     def _buffer_episodes(self) -> int:
         """Rows (episodes) of the replay storage: ``buffer_size`` counts transitions, so enough rows for that
@@ -402,7 +380,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             device=self.device,
             n_envs=self.n_envs,
             seed=self.seed,
-            redraw_noise=self.thesis_code_compat and thesis_code.REDRAW_NOISE,
+            redraw_noise=self.semantics.redraw_noise,
             recent_window=self.model_window,
         )
 
@@ -417,11 +395,12 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         self.critic_lr_schedule = FloatSchedule(self.critic_learning_rate)
         self.model_lr_schedule = FloatSchedule(self.model_learning_rate)
         self.set_random_seed(self.seed)
+        self.semantics = self.make_semantics(self.thesis_code_compat)  # again: load() sets the flag after __init__
         self.observation_model = OtherAgentsObservationModel(
             self.agent_spec,
             self.other_obs_sigma,
             self.other_act_tau,
-            per_subspace=thesis_code.ACTION_NOISE_PER_SUBSPACE if self.thesis_code_compat else True,
+            per_subspace=self.semantics.action_noise_per_subspace,
         )
         if self.replay_buffer is None:
             self.replay_buffer = self._make_replay_buffer()
@@ -446,6 +425,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         return [
             *super()._excluded_save_params(),
             "observation_model",
+            "semantics",
             "_last_model_step",
             "_compile_fallback",
             "_model_step",

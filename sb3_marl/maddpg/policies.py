@@ -259,6 +259,32 @@ class MADDPGPolicy(BasePolicy):
         dims = self.agent_spec.action_dims
         return th.cat([self.to_action(i, logits[i, ..., : dims[i]], explore) for i in range(len(dims))], dim=-1)
 
+    def actor_logits(self, obs_views: th.Tensor) -> th.Tensor:
+        """Every agent's actor on its own observations in its view ``(n, ..., joint_obs)``, with gradient:
+        ``mu_i(o_i)`` as logits ``(n, ..., act_max)``."""
+        return self.actors(self.own_obs(obs_views))
+
+    def target_actor_logits(
+        self, obs_views: th.Tensor, next_obs_views: th.Tensor, every_view: bool = False
+    ) -> th.Tensor:
+        """The target actors' logits at the next observations (no gradient): ``mu'_i(o'_i)`` ``(n, ..., act_max)``,
+        or with ``every_view`` ``mu'_j`` on every agent i's view of ``o'_j`` ``(n_j, n_i, ..., act_max)``.
+
+        :param obs_views: the observations before (what recurrent actors read first; MLP actors do not)
+        :param next_obs_views: the next observations in each agent's view ``(n, ..., joint_obs)``
+        """
+        select = self.all_views_obs if every_view else self.own_obs
+        return self.actors_target(select(next_obs_views))
+
+    def view_logits(self, own_logits: th.Tensor, model_logits: th.Tensor) -> th.Tensor:
+        """Agent j's logits in every agent i's view ``(n_j, n_i, ..., act_max)``: agent i's own (``own_logits``
+        ``(n, ..., act_max)``) where ``j == i``, agent i's model of j (``model_logits`` ``(pairs, ..., act_max)``, in
+        :attr:`model_pairs` order) elsewhere."""
+        logits = own_logits.new_empty((len(own_logits), *own_logits.shape))
+        logits[self._own_index, self._own_index] = own_logits
+        logits[self._model_agent, self._model_view] = model_logits
+        return logits
+
     def own_obs(self, obs_views: th.Tensor) -> th.Tensor:
         """Each agent's own observation from its view ``(n, ..., joint_obs)`` -> ``(n, ..., obs_max)`` (zero-padded),
         the actors' stacked input."""
@@ -314,6 +340,10 @@ class MADDPGPolicy(BasePolicy):
         if self.critic_inputs == "local":
             return _gather_last(joint, self._local_critic_index)
         return joint
+
+    def critic_values(self, critic_inputs: th.Tensor) -> th.Tensor:
+        """Every agent's ``Q_i`` of its inputs ``(n, ..., in_max)`` (:meth:`critic_inputs_all`) -> ``(n, ..., 1)``."""
+        return self.critics(critic_inputs)
 
     def set_training_mode(self, mode: bool) -> None:
         # Called at every env step by predict(): recursing through the modules only when the mode changes

@@ -285,11 +285,34 @@ class MlpLstmPolicy(MADDPGPolicy):
         width = max(self.critic_input_dim(i) for i in range(self.agent_spec.n_agents))
         return nn.ModuleList([RecurrentCritic(width, self.lstm_hidden_size) for _ in range(self.agent_spec.n_agents)])
 
+    def critic_values(self, critic_inputs: th.Tensor) -> th.Tensor:
+        """Every agent's ``Q_i`` along whole episodes ``(n, B, L, in)`` from its learned initial state (eq 3.4: each
+        critic one ``nn.LSTM`` pass, with gradient) -> ``(n, B, L, 1)``."""
+        return th.stack([critic.sequence(x)[0] for critic, x in zip(self.critics, critic_inputs)])
+
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()
         data["lstm_hidden_size"] = self.lstm_hidden_size
         data["recurrent_actor"] = self.recurrent_actor
         return data
+
+    # -- recurrent actors: learning along the stored episodes -----------------------------------------------
+    def actor_logits(self, obs_views: th.Tensor) -> th.Tensor:
+        """Recurrent actors: ``mu_i(o_{i,1..t})`` along the stored episodes ``(n, B, L, joint_obs)`` from the learned
+        initial state, with gradient through the whole episode (no stored, stale hidden state)."""
+        if not self.recurrent_actor:
+            return super().actor_logits(obs_views)
+        return self.actors.sequence(self.own_obs(obs_views))
+
+    def target_actor_logits(
+        self, obs_views: th.Tensor, next_obs_views: th.Tensor, every_view: bool = False
+    ) -> th.Tensor:
+        """Recurrent target actors: the state after ``o_1..o_t`` of the stored episode, then one step on ``o'_t``, for
+        every t (the next action of eq 3.3)."""
+        if not self.recurrent_actor:
+            return super().target_actor_logits(obs_views, next_obs_views, every_view)
+        select = self.all_views_obs if every_view else self.own_obs
+        return self.actors_target.next_step_logits(select(obs_views), select(next_obs_views))
 
     # -- recurrent actors: acting on the history -----------------------------------------------------------
     @property

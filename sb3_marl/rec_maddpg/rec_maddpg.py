@@ -12,7 +12,6 @@ hidden state is ever stale), and the target actors run along them to give the ne
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -20,9 +19,10 @@ import torch as th
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_marl.common.buffers import MultiAgentSamples
-from sb3_marl.maddpg import thesis_code
 from sb3_marl.maddpg.maddpg import MADDPG
-from sb3_marl.rec_maddpg.policies import MlpLstmPolicy, StackedRecurrent
+from sb3_marl.maddpg.semantics import ThesisText
+from sb3_marl.rec_maddpg.policies import MlpLstmPolicy
+from sb3_marl.rec_maddpg.semantics import RecThesisCode, RecThesisText
 
 
 class RecMADDPG(MADDPG):
@@ -40,6 +40,8 @@ class RecMADDPG(MADDPG):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpLstmPolicy": MlpLstmPolicy, "MlpLstm": MlpLstmPolicy}
+    semantics_classes: ClassVar[tuple[type[ThesisText], type[ThesisText]]] = (RecThesisText, RecThesisCode)
+    semantics: RecThesisText
 
     def __init__(
         self,
@@ -51,7 +53,7 @@ class RecMADDPG(MADDPG):
         **kwargs: Any,
     ) -> None:
         recurrent_actor = (kwargs.get("policy_kwargs") or {}).get("recurrent_actor", False)
-        if recurrent_actor and kwargs.get("thesis_code_compat", False):
+        if recurrent_actor and not self.make_semantics(kwargs.get("thesis_code_compat", False)).recurrent_actors:
             raise ValueError(
                 "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors"
             )
@@ -67,11 +69,8 @@ class RecMADDPG(MADDPG):
         return self.buffer_size
 
     def _sample_batch(self, batch_size: int) -> MultiAgentSamples:
-        """Uniform whole episodes (eq 3.2), zero-padded with a mask (to the longest of the batch; the thesis code:
-        to the full episode length, whose padded steps its losses count)."""
-        if self.thesis_code_compat:
-            return thesis_code.sample_episodes(self.replay_buffer, batch_size)
-        return self.replay_buffer.sample_episodes(batch_size)
+        """Whole episodes (eq 3.2), zero-padded with a mask, as the semantics draw them."""
+        return self.semantics.sample_episodes(self.replay_buffer, batch_size)
 
     # -- recurrent actors ---------------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
@@ -102,46 +101,51 @@ class RecMADDPG(MADDPG):
         # the envs reset themselves where done: those copies start a new episode at the next step
         self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
 
-    def _actor_logits(self, batch: MultiAgentSamples) -> th.Tensor:
-        """Recurrent actors: ``mu_i(o_{i,1..t})`` along the stored episodes from the learned initial state, with
-        gradient through the whole episode (no stored, stale hidden state)."""
-        if not self.policy.recurrent_actor:
-            return super()._actor_logits(batch)
-        return self.policy.actors.sequence(self.policy.own_obs(batch.obs))
+    # -- the update: Algorithm 3, all agents at once along whole episodes ------------------------------------
+    def critic_targets(self, batch: MultiAgentSamples, stored_inputs: th.Tensor | None = None) -> th.Tensor:
+        """Eq 3.3: ``y_t = r_t + gamma (1 - d_t) Q'_i(o_{t+1}, a', h_t)`` for every step t of the episodes and every
+        agent i, in agent i's view; ``h_t`` the target critic's state after the stored steps ``1..t``.
 
-    def _target_actor_logits(
-        self, batch: MultiAgentSamples, actor_inputs: Callable[[th.Tensor], th.Tensor]
-    ) -> th.Tensor:
-        """Recurrent target actors: the state after ``o_1..o_t`` of the stored episode, then one step on ``o'_t``
-        for every t (the next action of eq 3.3)."""
-        if not self.policy.recurrent_actor:
-            return super()._target_actor_logits(batch, actor_inputs)
-        return self.policy.actors_target.next_step_logits(actor_inputs(batch.obs), actor_inputs(batch.next_obs))
+        :param stored_inputs: each critic's input of the stored steps (built here when not given)
+        :return: ``(n, B, L, 1)``
+        """
+        policy = self.policy
+        if stored_inputs is None:
+            stored_inputs = policy.critic_inputs_all(batch.obs, batch.actions)
+        with th.no_grad():
+            next_actions = self._target_actions(batch)  # a' (eq 3.3): mu'_i, and i's models of the others
+            next_inputs = policy.critic_inputs_all(batch.next_obs, next_actions)
+            q_next = self.semantics.target_q_next(policy.critics_target, stored_inputs, next_inputs)
+            rewards = batch.rewards.movedim(-1, 0).unsqueeze(-1)  # r_t of each agent
+            return rewards + self.gamma * (1.0 - batch.terminated) * q_next
 
-    # -- the recurrent critics ------------------------------------------------------------------------------------
-    def _q_stored(self, batch: MultiAgentSamples, inputs: th.Tensor) -> th.Tensor:
-        """Eq 3.4: Q along the stored episodes from the learned initial state (one LSTM pass with gradient)."""
-        return th.stack([critic.sequence(x)[0] for critic, x in zip(self.policy.critics, inputs)])
+    def critic_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Eq 3.4-3.5: ``mean (y_t - Q_i(o_t, a_t, h_{t-1}))^2`` over the valid steps of the episodes, ``Q_i`` run
+        along each stored episode from its learned initial state (one LSTM pass with gradient); summed over agents.
 
-    def _target_q_next(self, batch: MultiAgentSamples, next_inputs: th.Tensor) -> th.Tensor:
-        """Eq 3.3. Default: the target critic's state ``h_t`` is carried along the real episode (o_1..o_t with the
-        stored actions), then one step with ``(o_{t+1}, a'_{t+1})`` is branched off it for all (b, t) at once.
-        ``thesis_code_compat``: the target critic is rerun from h0 over the sequence of next steps only."""
-        critics = self.policy.critics_target
-        if self.thesis_code_compat:
-            return thesis_code.target_q_next(critics, next_inputs)
-        # one batched pass over all agents: the states along the stored episodes, then the branched steps
-        stacked = StackedRecurrent(critics)
-        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
-        return stacked.step(next_inputs, h_all[:, :, 1:], c_all[:, :, 1:])
+        :return: the total, and per agent the loss and the mean Q ``(n,)``
+        """
+        policy = self.policy
+        stored_inputs = policy.critic_inputs_all(batch.obs, batch.actions)  # (o_t, a_t) in agent i's view
+        targets = self.critic_targets(batch, stored_inputs)
+        q = policy.critic_values(stored_inputs)  # Q_i(o_t, a_t, h_{t-1}) along each stored episode
+        losses = self._batch_mean((q - targets) ** 2, batch, "critic")
+        return losses.sum(), losses, self._batch_mean(q.detach(), batch)
 
-    def _q_own_action(self, batch: MultiAgentSamples, branch_inputs: th.Tensor) -> th.Tensor:
-        """Eq 3.6. Default: one step branched from the critic's real-episode state ``h_{t-1}`` for all (b, t) at
-        once. ``thesis_code_compat``: the critic is rerun along the episode with ``a_i := mu_i(o_s)`` at every step,
-        its states detached between steps."""
-        critics = self.policy.critics
-        if self.thesis_code_compat:
-            return thesis_code.q_own_action(critics, branch_inputs)
-        stacked = StackedRecurrent(critics)
-        h_all, c_all = stacked.states(self.policy.critic_inputs_all(batch.obs, batch.actions))
-        return stacked.step(branch_inputs, h_all[:, :, :-1], c_all[:, :, :-1])
+    def actor_loss(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
+        """Eq 3.6 as a loss: ``-Q_i(o_t, mu_i(o_t), a_-i,t, h_{t-1}) + reg * mean(logits^2)`` at every valid step,
+        ``h_{t-1}`` the critic's state along the stored episode, ``a_-i`` from agent i's view.
+
+        :return: the total and per agent the loss ``(n,)``
+        """
+        policy = self.policy
+        logits = policy.actor_logits(batch.obs)  # mu_i(o_t) (recurrent actors: mu_i(o_1..o_t)), with gradient
+        own_replaced = policy.with_own_actions(batch.actions, policy.joint_actions(logits))
+        stored_inputs = policy.critic_inputs_all(batch.obs, batch.actions)
+        branch_inputs = policy.critic_inputs_all(batch.obs, own_replaced)
+        q = self.semantics.q_own_action(policy.critics, stored_inputs, branch_inputs)  # Q_i(.., mu_i(o_t), .., h_{t-1})
+        regularizer = policy.logit_sq_mean(logits)
+        losses = -self._batch_mean(q, batch, "actor_q") + self.actor_logit_reg * self._batch_mean(
+            regularizer, batch, "actor_reg"
+        )
+        return losses.sum(), losses

@@ -74,7 +74,7 @@ def q_errors(model: Any, episodes: list[dict[str, np.ndarray]], seed: int = 0) -
         model.observation_model,
         n_envs=len(episodes),
         seed=seed,
-        redraw_noise=model.thesis_code_compat,
+        redraw_noise=model.semantics.redraw_noise,
         recent_window=1,
         device=model.device,
     )
@@ -95,7 +95,7 @@ def q_errors(model: Any, episodes: list[dict[str, np.ndarray]], seed: int = 0) -
     model.policy.set_training_mode(False)
     with th.no_grad():
         inputs = model.policy.critic_inputs_all(batch.obs, batch.actions)
-        q = model._q_stored(batch, inputs)[..., 0].movedim(0, -1).cpu().numpy()  # (B, L, n)
+        q = model.policy.critic_values(inputs)[..., 0].movedim(0, -1).cpu().numpy()  # (B, L, n)
     errors, by_steps_left = [], defaultdict(list)
     for k, ep in enumerate(episodes):
         steps = len(ep["actions"])

@@ -194,7 +194,7 @@ def resolve_hyperparams(args: argparse.Namespace) -> tuple[str, dict[str, Any], 
     )
     env_kwargs = dict(hyperparams.pop("env_kwargs", {}) or {})
     env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
-    if hyperparams.get("thesis_code_compat") and args.task in THESIS_TASKS:
+    if args.task in THESIS_TASKS and ALGOS[algo].thesis_code_tasks_of(hyperparams):
         # the thesis code's semantics include its tasks (as the library does for a task name; run.yml records it)
         env_kwargs.setdefault("thesis_code", True)
     return algo, hyperparams, overrides, env_kwargs
