@@ -32,9 +32,9 @@ import numpy as np
 import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# this checkout's library before an installed one: a campaign runs the code of the checkout it is started from
 sys.path.insert(0, ROOT)
 
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 from machine_info import code_commit, machine_line  # noqa: E402
 
 from sb3_marl.zoo import report as zoo_report  # noqa: E402

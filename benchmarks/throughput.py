@@ -239,11 +239,11 @@ def one_run(
     """
     import torch as th
 
-    from sb3_marl import MADDPG, RecMADDPG
     from sb3_marl.common.callbacks import EnvStepEvalCallback
     from sb3_marl.common.utils import keep_freed_memory
     from sb3_marl.envs import make_vec_env
     from sb3_marl.zoo import checkpoint as ckpt
+    from sb3_marl.zoo.config import ALGOS
     from sb3_marl.zoo.train import COMPILE_MIN_TIMESTEPS
 
     th.set_num_threads(threads)
@@ -252,7 +252,7 @@ def one_run(
     # as the zoo runs it: a long run compiles the agent-model step
     hp["compile_agent_models"] = steps >= COMPILE_MIN_TIMESTEPS
     hp.update(overrides or {})
-    cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
+    cls = ALGOS[algo]
     load_start = time.perf_counter()
     found = ckpt.latest_checkpoint(run_dir) if run_dir and checkpoint_freq > 0 else None
     env = make_vec_env(task, n_envs=n_envs, seed=None if found else 0)
@@ -377,45 +377,12 @@ def bench_run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 # -- 3. update cost, naive vs batched ------------------------------------------------------------------------------
-UPDATE_SNIPPET = r"""
-import json, sys, time
-import torch as th
-th.set_num_threads(int(sys.argv[1]))
-device = sys.argv[4] if len(sys.argv) > 4 else "cpu"
-sync = th.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-from sb3_marl import MADDPG, RecMADDPG
-try:
-    from sb3_marl.common.utils import keep_freed_memory
-    keep_freed_memory()
-except ImportError:  # code from before it existed
-    pass
-rows = []
-for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
-    for task in sys.argv[2].split(","):
-        model = cls(policy, task, seed=0, use_agent_models=True, device=device)
-        model.learn(model.learning_starts)
-        model.train(1, model.batch_size)
-        repeats = int(sys.argv[3])
-        sync()
-        start = time.perf_counter()
-        for _ in range(repeats):
-            model.train(1, model.batch_size)
-        sync()
-        total = (time.perf_counter() - start) / repeats * 1000
-        start = time.perf_counter()
-        for _ in range(repeats):
-            model._train_agent_models()
-        sync()
-        models = (time.perf_counter() - start) / repeats * 1000
-        rows.append({"algo": cls.__name__, "task": task, "round_ms": total, "agent_models_ms": models})
-print(json.dumps(rows))
-"""
-
-
 def update_costs(tree: str, threads: int, tasks: str, repeats: int, device: str = "cpu") -> list[dict[str, Any]]:
+    """The update rounds of the library in ``tree`` (a checkout: :data:`NAIVE_REF`'s, or this one), timed by
+    ``update_round_cost.py`` in a process of its own on that library."""
     env = dict(os.environ, PYTHONPATH=tree)
     out = subprocess.run(
-        [sys.executable, "-c", UPDATE_SNIPPET, str(threads), tasks, str(repeats), device],
+        [sys.executable, os.path.join(HERE, "update_round_cost.py"), str(threads), tasks, str(repeats), device],
         capture_output=True,
         text=True,
         env=env,
@@ -534,40 +501,41 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # -- 5. denormal floats: a trained model against a new one, with and without flushing them --------------------
-DENORMALS_SNIPPET = r"""
-import json, sys, time
-import torch as th
-threads, algo, task, trained_dir, repeats, flush = sys.argv[1:7]
-th.set_num_threads(int(threads))  # before any torch work: the worker threads inherit the float mode
-import sb3_marl.maddpg.maddpg as maddpg_module
-if flush == "keep":
-    maddpg_module.flush_denormals = lambda: False  # the algorithms' setting, left out
-from stable_baselines3.common.logger import configure
-from sb3_marl import MADDPG, RecMADDPG
-from sb3_marl.common.utils import keep_freed_memory
-from sb3_marl.envs import make_vec_env
-from sb3_marl.zoo import checkpoint as ckpt
-from throughput import thesis_settings
-keep_freed_memory()
-cls = {"maddpg": MADDPG, "rec_maddpg": RecMADDPG}[algo]
-policy, n_envs, hp = thesis_settings(algo, task)
-found = ckpt.latest_checkpoint(trained_dir)
-trained, _ = ckpt.load_checkpoint(cls, trained_dir, *found, make_vec_env(task, n_envs=n_envs), "cpu")
-trained.set_logger(configure(None, [""]))
-new = cls(policy, make_vec_env(task, n_envs=n_envs), seed=0, device="cpu", **hp)
-new.learn(new.learning_starts)
-times = {"trained": [], "new": []}
-for model in (trained, new):
-    model.train(1, model.batch_size)  # warm-up
-for _ in range(int(repeats)):
-    for name, model in (("trained", trained), ("new", new)):
-        start = time.perf_counter()
-        for _ in range(3):
-            model.train(1, model.batch_size)
-        times[name].append((time.perf_counter() - start) / 3 * 1000)
-from sb3_marl.common.utils import flushes_denormals
-print(json.dumps({"checkpoint_steps": found[0], "flushes": flushes_denormals(), "round_ms": times}))
-"""
+def denormal_rounds(threads: int, algo: str, task: str, trained_dir: str, repeats: int, mode: str) -> dict[str, Any]:
+    """The ``_denormals`` process of :func:`bench_denormals`: update rounds of the checkpoint's model and of a new one,
+    alternated, ``mode`` ``"keep"`` (the algorithms' flush left out) or ``"flush"`` (their default)."""
+    import torch as th
+
+    th.set_num_threads(threads)  # before any torch work: the worker threads inherit the float mode
+    import sb3_marl.maddpg.maddpg as maddpg_module
+
+    if mode == "keep":
+        maddpg_module.flush_denormals = lambda: False  # the algorithms' setting, left out
+    from stable_baselines3.common.logger import configure
+
+    from sb3_marl.common.utils import flushes_denormals, keep_freed_memory
+    from sb3_marl.envs import make_vec_env
+    from sb3_marl.zoo import checkpoint as ckpt
+    from sb3_marl.zoo.config import ALGOS
+
+    keep_freed_memory()
+    cls = ALGOS[algo]
+    policy, n_envs, hp = thesis_settings(algo, task)
+    found = ckpt.latest_checkpoint(trained_dir)
+    trained, _ = ckpt.load_checkpoint(cls, trained_dir, *found, make_vec_env(task, n_envs=n_envs), "cpu")
+    trained.set_logger(configure(None, [""]))
+    new = cls(policy, make_vec_env(task, n_envs=n_envs), seed=0, device="cpu", **hp)
+    new.learn(new.learning_starts)
+    times: dict[str, list[float]] = {"trained": [], "new": []}
+    for model in (trained, new):
+        model.train(1, model.batch_size)  # warm-up
+    for _ in range(repeats):
+        for name, model in (("trained", trained), ("new", new)):
+            start = time.perf_counter()
+            for _ in range(3):
+                model.train(1, model.batch_size)
+            times[name].append((time.perf_counter() - start) / 3 * 1000)
+    return {"checkpoint_steps": found[0], "flushes": flushes_denormals(), "round_ms": times}
 
 
 def bench_denormals(args: argparse.Namespace) -> dict[str, Any]:
@@ -581,14 +549,15 @@ def bench_denormals(args: argparse.Namespace) -> dict[str, Any]:
             f"denormals needs --trained DIR, a folder holding a checkpoint of a timed run or of the zoo; got "
             f"{args.trained!r}"
         )
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, HERE]))
     result: dict[str, Any] = {"algo": args.algo, "task": args.task, "threads": args.threads, "rows": []}
     print("| model | keep denormals (ms) | flush denormals (ms) |")
     print("|---|---:|---:|")
     medians: dict[str, dict[str, float]] = {}
     for mode in ("keep", "flush"):
-        cmd = [sys.executable, "-c", DENORMALS_SNIPPET, str(args.threads), args.algo, args.task, args.trained]
-        out = subprocess.run(cmd + [str(args.repeats), mode], stdout=subprocess.PIPE, env=env, text=True, check=True)
+        # one process per mode: the float mode is the process's, taken by torch's threads when they start
+        cmd = [sys.executable, os.path.abspath(__file__), "_denormals", "--threads", str(args.threads)]
+        cmd += ["--algo", args.algo, "--task", args.task, "--trained", args.trained, "--repeats", str(args.repeats)]
+        out = subprocess.run([*cmd, "--mode", mode], stdout=subprocess.PIPE, text=True, check=True)
         measured = json.loads(out.stdout.strip().splitlines()[-1])
         result["checkpoint_steps"] = measured["checkpoint_steps"]
         result[f"{mode}_flushes"] = measured["flushes"]
@@ -606,7 +575,7 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
     """Eager vs compiled agent-model step, thesis settings with agent models, in this process."""
     import torch as th
 
-    from sb3_marl import MADDPG, RecMADDPG
+    from sb3_marl.zoo.config import ALGOS
 
     th.set_num_threads(args.threads)
     rows = []
@@ -614,9 +583,8 @@ def bench_compile(args: argparse.Namespace) -> dict[str, Any]:
         "| algo | task | round, eager (ms) | compiled (ms) | agent models, eager (ms) | compiled (ms) | compile (s) |"
     )
     print("|---|---|---:|---:|---:|---:|---:|")
-    for cls, algo in ((MADDPG, "maddpg"), (RecMADDPG, "rec_maddpg")):
-        if algo not in args.algos.split(","):
-            continue
+    for algo in args.algos.split(","):
+        cls = ALGOS[algo]
         for task in args.tasks.split(","):
             policy, n_envs, hp = thesis_settings(algo, task, agent_models=True)
             models, compile_s = {}, 0.0
@@ -707,14 +675,15 @@ def bench_sampling(args: argparse.Namespace) -> dict[str, Any]:
     agent-model batches of 64) and per update round, spread with obs noise 0.6 and agent models, thesis settings."""
     import torch as th
 
-    from sb3_marl import MADDPG, RecMADDPG
+    from sb3_marl.zoo.config import ALGOS
 
     th.set_num_threads(args.threads)
     rows = []
     print("| algo | main batch (ms) | 20 agent-model batches (ms) | update round (ms) |")
     print("|---|---:|---:|---:|")
     models = {}
-    for cls, policy in ((MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")):
+    for cls in (ALGOS["maddpg"], ALGOS["rec_maddpg"]):
+        policy = next(iter(cls.policy_aliases))
         model = cls(policy, "spread", seed=0, use_agent_models=True, other_obs_sigma=0.6, device=args.device)
         model.learn(model.learning_starts)
         models[cls.__name__] = model
@@ -798,8 +767,8 @@ def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
     """Update rounds and training chunks at 1 and 2 torch threads, alternated in one process."""
     import torch as th
 
-    from sb3_marl import MADDPG, RecMADDPG
     from sb3_marl.common.utils import flush_denormals, keep_freed_memory
+    from sb3_marl.zoo.config import ALGOS
 
     flush_denormals()  # before torch starts its worker threads: they inherit the float mode
     keep_freed_memory()
@@ -807,9 +776,8 @@ def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
     print(f"| algo | task | round, 1 thread (ms) | 2 threads (ms) | {chunk:,} env steps, 1 thread (s) | 2 (s) |")
     print("|---|---|---:|---:|---:|---:|")
     rows = []
-    for cls, algo in ((MADDPG, "maddpg"), (RecMADDPG, "rec_maddpg")):
-        if algo not in args.algos.split(","):
-            continue
+    for algo in args.algos.split(","):
+        cls = ALGOS[algo]
         for task in args.tasks.split(","):
             policy, n_envs, hp = thesis_settings(algo, task, agent_models=True)
             hp["compile_agent_models"] = True  # as the zoo runs 1.5M steps
@@ -864,8 +832,8 @@ def bench_narrow(args: argparse.Namespace) -> dict[str, Any]:
     import torch as th
     from peers import make_ours
 
-    from sb3_marl import MADDPG, RecMADDPG
     from sb3_marl.common import stacked
+    from sb3_marl.zoo.config import ALGOS
 
     th.set_num_threads(args.threads)
     repeats = max(args.repeats, 3)
@@ -909,8 +877,16 @@ def bench_narrow(args: argparse.Namespace) -> dict[str, Any]:
     peer = make_ours(0)
     peer.learn(peer.learning_starts + 100)
     models["MADDPG, peer settings (speaker_listener)"] = peer
-    for label, cls, policy in (("MADDPG", MADDPG, "MlpPolicy"), ("Rec-MADDPG", RecMADDPG, "MlpLstm")):
-        model = cls(policy, "spread", seed=0, use_agent_models=True, compile_agent_models=False, device="cpu")
+    for label, algo in (("MADDPG", "maddpg"), ("Rec-MADDPG", "rec_maddpg")):
+        cls = ALGOS[algo]
+        model = cls(
+            next(iter(cls.policy_aliases)),
+            "spread",
+            seed=0,
+            use_agent_models=True,
+            compile_agent_models=False,
+            device="cpu",
+        )
         model.learn(model.learning_starts)
         models[f"{label}, thesis settings (spread)"] = model
     round_rows = []
@@ -944,7 +920,7 @@ def bench_narrow(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=[*SECTIONS, "all", "_run"])
+    parser.add_argument("what", choices=[*SECTIONS, "all", "_run", "_denormals"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument(
         "--device", default="cpu", help="torch device of updates, rec-floor, compile, recurrent-actor (e.g. cuda)"
@@ -971,7 +947,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--algo", default="maddpg")
     parser.add_argument("--task", default="spread")
     parser.add_argument("--models", default="on")
+    parser.add_argument("--mode", default="flush", choices=["keep", "flush"])  # internal: _denormals
     args = parser.parse_args(argv)
+    if args.what == "_denormals":
+        row = denormal_rounds(args.threads, args.algo, args.task, args.trained, args.repeats, args.mode)
+        print(json.dumps(row))
+        return 0
     if args.what == "_run":
         row = one_run(
             args.algo,

@@ -1,4 +1,4 @@
-"""benchmarks/learning.py: a seed interrupted after a checkpoint resumes to what a straight run computes."""
+"""benchmarks/learning.py: each seed is a zoo run; one killed after a checkpoint resumes to the straight run."""
 
 from __future__ import annotations
 
@@ -12,10 +12,14 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 import learning  # noqa: E402
 
 
-def job(algo: str, **extra) -> dict:
+class Killed(BaseException):
+    """A kill -9 after a checkpoint: not an exception the zoo handles (it writes no checkpoint of its own)."""
+
+
+def job(algo: str, results_dir: str, **extra) -> dict:
     # 3,000 env steps on spread under action noise with agent models, updates from step 1,000 on with small
     # batches, an evaluation (5 episodes) and a checkpoint every 1,000 steps
-    small = {"learning_starts": 1000, "batch_size": 64 if algo == "maddpg" else 8}
+    small = {"learning_starts": 1000, "batch_size": 64 if algo == "maddpg" else 8, "compile_agent_models": False}
     return dict(
         algo=algo,
         task="spread",
@@ -32,26 +36,39 @@ def job(algo: str, **extra) -> dict:
         other_obs_sigma=0.0,
         other_act_tau=5.0,
         overrides=small,
+        results_dir=results_dir,
         **extra,
     )
 
 
+def kill_after_checkpoint(monkeypatch, step: int) -> None:
+    from sb3_marl.zoo import checkpoint as ckpt
+
+    save = ckpt.save_checkpoint
+
+    def save_then_die(model, run_dir, *args, **kwargs):
+        written = save(model, run_dir, *args, **kwargs)
+        if model.num_timesteps >= step:
+            raise Killed
+        return written
+
+    monkeypatch.setattr(ckpt, "save_checkpoint", save_then_die)
+
+
 @pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg_lstm_actor"])
-def test_resumed_seed_computes_the_straight_run(tmp_path, algo):
-    straight = learning.run_seed(job(algo, results_dir=str(tmp_path)))
+def test_a_seed_killed_after_a_checkpoint_resumes_to_the_straight_run(tmp_path, monkeypatch, algo):
+    straight = learning.run_seed(job(algo, str(tmp_path / "straight")))
+    assert straight["finished"] and straight["segments"] == 1
 
     resumed_dir = str(tmp_path / "resumed")
-    os.makedirs(resumed_dir)
-    assert learning.run_seed(job(algo, stop_after=2000, results_dir=resumed_dir)) is None
-    stem = os.path.join(resumed_dir, f"learning_{algo}_spread_act5_s3")
-    assert os.path.exists(os.path.join(f"{stem}_ckpt", "replay_buffer.pkl"))
-    # an evaluation after the checkpoint that the interruption lost: recomputed, not kept
-    with open(f"{stem}.json") as f:
-        partial = json.load(f)
-    partial["evaluations"].append(dict(partial["evaluations"][-1], timesteps=2500, success_rate=-1.0))
-    with open(f"{stem}.json", "w") as f:
-        json.dump(partial, f)
-    resumed = learning.run_seed(job(algo, results_dir=resumed_dir))
+    with monkeypatch.context() as patch:
+        kill_after_checkpoint(patch, 2000)
+        with pytest.raises(Killed):
+            learning.run_seed(job(algo, resumed_dir))
+    run_dir = learning.run_folder(job(algo, resumed_dir))
+    assert run_dir.endswith(os.path.join("learning_runs", algo, f"learning_{algo}_spread_act5_s3"))
+    assert learning.zoo_command(job(algo, resumed_dir), run_dir)[:2] == ["--resume", run_dir]
+    resumed = learning.run_seed(job(algo, resumed_dir))
 
     def numbers(result: dict) -> list[tuple]:
         return [(e["timesteps"], e["success_rate"], e["mean_return"]) for e in result["evaluations"]]
@@ -59,16 +76,38 @@ def test_resumed_seed_computes_the_straight_run(tmp_path, algo):
     assert [e[0] for e in numbers(straight)] == [1000, 2000, 3000]
     # the updates between 2,000 and 3,000 (trained weights, exploration and noise draws) give the same returns
     assert numbers(resumed) == numbers(straight)
-    assert resumed["finished"] and os.path.exists(f"{stem}_model.zip") and not os.path.exists(f"{stem}_ckpt")
-    assert learning.run_seed(job(algo, results_dir=resumed_dir)) == resumed  # a finished seed is skipped
+    assert resumed["finished"] and resumed["commit"] is not None and resumed["machine"]
+    with open(os.path.join(resumed_dir, f"learning_{algo}_spread_act5_s3.json")) as f:
+        assert json.load(f) == resumed
+    assert learning.run_seed(job(algo, resumed_dir)) == resumed  # a finished seed is skipped
 
 
-def test_damaged_checkpoint_is_reported(tmp_path, capsys):
-    assert learning.run_seed(job("maddpg", stop_after=1000, results_dir=str(tmp_path))) is None
-    buffer = tmp_path / "learning_maddpg_spread_act5_s3_ckpt" / "replay_buffer.pkl"
-    buffer.write_bytes(buffer.read_bytes()[:100])
+def test_a_damaged_checkpoint_is_reported(tmp_path, monkeypatch, capfd):
+    with monkeypatch.context() as patch:
+        kill_after_checkpoint(patch, 1000)
+        with pytest.raises(Killed):
+            learning.run_seed(job("maddpg", str(tmp_path)))
+    run_dir = learning.run_folder(job("maddpg", str(tmp_path)))
+    for name in os.listdir(run_dir):
+        if name.startswith("replay_buffer") and name.endswith(".pkl"):
+            path = os.path.join(run_dir, name)
+            with open(path, "rb") as f:
+                head = f.read(100)
+            with open(path, "wb") as f:
+                f.write(head)
     argv = ["--algo", "maddpg", "--task", "spread", "--other-act-tau", "5", "--seeds", "3", "--timesteps", "3000"]
     argv += ["--n-envs", "4", "--eval-freq", "1000", "--eval-episodes", "5", "--checkpoint-freq", "1000"]
     assert learning.main([*argv, "--workers", "1", "--results-dir", str(tmp_path)]) == 2
-    err = capsys.readouterr().err
-    assert "replay_buffer.pkl is damaged" in err and "no intact checkpoint" in err
+    err = capfd.readouterr().err  # the zoo's message comes from the seed's worker process
+    assert "is damaged" in err and "the zoo exited with 2" in err
+
+
+def test_the_whole_vector_action_noise_reaches_the_model_and_only_inside_its_block():
+    from sb3_marl import MADDPG
+    from sb3_marl.maddpg.semantics import ThesisText
+
+    with learning.whole_vector_action_noise(True):
+        inside = MADDPG("MlpPolicy", "spread", n_envs=1, other_act_tau=5.0, seed=0)
+    outside = MADDPG("MlpPolicy", "spread", n_envs=1, other_act_tau=5.0, seed=0)
+    assert inside.observation_model.per_subspace is False and outside.observation_model.per_subspace is True
+    assert ThesisText.action_noise_per_subspace is True
