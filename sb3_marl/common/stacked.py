@@ -351,11 +351,11 @@ class SegmentedSimplex:
 
     def density_terms(
         self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """Per sub-space of stacked ``logits`` ``(G, ..., D_max)`` and the concatenated ``values`` ``(..., sum D_g)``:
         the Gumbel-Softmax log density of the values (:func:`sb3_marl.common.distributions.relaxed_log_prob`)
-        ``(..., S)``, the categorical entropy of softmax(logits) ``(..., S)``, ``log pi``, ``pi = softmax(logits)``
-        and ``w = softmax(log pi - T log y)`` ``(..., S, K)``, all from one log-softmax."""
+        ``(..., S)``, the categorical entropy of softmax(logits) ``(..., S)``, ``log pi`` and
+        ``w = softmax(log pi - T log y)`` ``(..., S, K)``, all from one log-softmax."""
         valid, k = self.valid, self.sizes
         log_pi = _log_softmax(self.gather(logits))
         log_y = th.log(self.gather_values(values).clamp_min(eps))  # 0 in the padding
@@ -366,15 +366,14 @@ class SegmentedSimplex:
         e = _exp(shifted - top)
         total = e.sum(-1, keepdim=True)
         log_prob = const + body - k * (total.log() + top).squeeze(-1)
-        pi = _exp(log_pi)
-        entropy = -(pi * log_pi * valid).sum(-1)
-        return log_prob, entropy, log_pi, pi, e / total
+        entropy = -(_exp(log_pi) * log_pi * valid).sum(-1)
+        return log_prob, entropy, log_pi, e / total
 
     def log_prob_and_entropy(
         self, logits: th.Tensor, values: th.Tensor, temperature: float = 1.0, eps: float = 1e-8
     ) -> tuple[th.Tensor, th.Tensor]:
         """The log density and the entropy of :meth:`density_terms`, per sub-space ``(..., S)``."""
-        log_prob, entropy, _, _, _ = self.density_terms(logits, values, temperature, eps)
+        log_prob, entropy, _, _ = self.density_terms(logits, values, temperature, eps)
         return log_prob, entropy
 
     def entropy(self, logits: th.Tensor) -> th.Tensor:

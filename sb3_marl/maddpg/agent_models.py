@@ -31,7 +31,7 @@ from sb3_marl.common.distributions import (
     categorical_kl_split,
     relaxed_log_prob_split,
 )
-from sb3_marl.common.stacked import SegmentedSimplex, StackedMLP
+from sb3_marl.common.stacked import EXP_FLOOR, SegmentedSimplex, StackedMLP
 from sb3_marl.envs.agents import BOX
 
 
@@ -59,10 +59,11 @@ def agent_model_loss_and_grad(
     :param member_weights: ``(G,)`` factor of each model's loss in the gradient
     :return: the losses ``(G,)`` and the gradient ``(G, B, D_max)``
     """
-    log_prob, entropy, log_pi, pi, w = layout.density_terms(logits, targets, temperature)
+    log_prob, entropy, log_pi, w = layout.density_terms(logits, targets, temperature)
     losses = -layout.per_member(log_prob + entropy_coef * entropy).reshape(layout.n_members, -1).mean(1)
     # dL_g/dz = -(d log p/dz + lambda dH/dz) / B, per valid entry and weighted by its model's factor
     scale = layout.valid / log_prob[..., 0].numel() * member_weights[layout.member_of].unsqueeze(-1)
+    pi = log_pi.clamp_min(EXP_FLOOR).exp()  # softmax(z), as the density's own exp (no underflow slow path)
     grad = (layout.sizes.unsqueeze(-1) * w - 1.0 + entropy_coef * pi * (log_pi + entropy.unsqueeze(-1))) * scale
     return losses, layout.ungather(grad)
 
