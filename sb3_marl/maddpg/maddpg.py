@@ -10,7 +10,9 @@ others' observations and actions carries the observation model's noise, thesis Â
 - Polyak averaging of every target network.
 
 The agents are members of stacked networks (:mod:`sb3_marl.common.stacked`), so each line runs for all agents at
-once; ``tests/test_method.py`` checks every one against a plain per-agent loop.
+once; ``tests/test_method.py`` checks every one against a plain per-agent loop. Where the thesis text and the thesis
+code differ (sampling, update order, loss padding, ...), the model's ``semantics`` object decides
+(:mod:`sb3_marl.maddpg.semantics`).
 """
 
 from __future__ import annotations

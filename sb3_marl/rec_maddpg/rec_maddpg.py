@@ -2,7 +2,9 @@
 
 It differs from :class:`~sb3_marl.MADDPG` only where the method does: the replay is sampled by episodes and the
 critic and actor losses run the recurrent critic along them (eq 3.3-3.6). Everything else (observation model,
-agent models, the update round, frequencies in env steps, saving) is MADDPG's.
+agent models, the update round, frequencies in env steps, saving) is MADDPG's; the thesis text's and the thesis
+code's choices of its own (the recurrent branches of eq 3.3 and 3.6, the episode padding) are in
+:mod:`sb3_marl.rec_maddpg.semantics`.
 
 With ``policy_kwargs=dict(recurrent_actor=True)`` the actors are recurrent too (the thesis's future work, §5): each
 acts on its own observation history, carried through the episode while collecting; the actor loss runs every
