@@ -1,0 +1,25 @@
+task: spread
+algo: maddpg
+n_timesteps: null
+seed: 1
+other_obs_sigma: 0.6
+other_act_tau: null
+n_envs: null
+hyperparams: null
+conf_file: null
+env_kwargs:
+- thesis_code:True
+eval_freq: 1000
+eval_episodes: 50
+save_freq: 100000
+log_folder: /work/campaign/logs_code_tasks
+tensorboard_log: null
+run_name: spread_obs0.6_s1
+trained_agent: null
+device: null
+progress: false
+log_interval: 25000
+resume: null
+backend: auto
+threads: 1
+verbose: 0
