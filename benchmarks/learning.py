@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import glob
+import json
 import os
 import sys
 import time
@@ -126,7 +127,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     result_path = f"{seed_stem(job)}.json"
     result: dict[str, Any] = {"evaluations": [], "wall_time": 0.0, "segments": 0}
     if os.path.exists(result_path):
-        result = load_json(result_path)
+        with open(result_path) as f:
+            result = json.load(f)
         if result.get("finished"):
             return result
     run_dir = run_folder(job)
@@ -159,13 +161,6 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
             result["finished"] = bool(yaml.safe_load(f).get("finished"))
     atomic_write_json(result_path, result)
     return result
-
-
-def load_json(path: str) -> dict[str, Any]:
-    import json
-
-    with open(path) as f:
-        return json.load(f)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -104,6 +104,13 @@ def grid(records: list[dict[str, Any]], columns: list[Column], commit: Any = Non
     return table([c[0] for c in columns], rows, {k for k, c in enumerate(columns) if c[2] is not None})
 
 
+def section_table(lines: list[str], columns: list[Column], key: str, file: str = "throughput.json") -> list[str]:
+    """A table of one section of a results file of ``throughput.py`` (its rows, its commit, the file's machine),
+    below the command ``lines``."""
+    data = load(file)
+    return [*command(*lines), *grid(data[key]["rows"], columns, data["commits"].get(key), data["machine"])]
+
+
 def algo(r: dict[str, Any]) -> str:
     return ALGO_NAMES[r["algo"]]
 
@@ -177,8 +184,6 @@ def floor() -> list[str]:
 
 
 def rec_floor() -> list[str]:
-    data = load("throughput.json")
-    key = "rec-floor_771839d"
     columns: list[Column] = [
         ("task", "task", None),
         ("floor (ms)", "floor_ms", ".1f"),
@@ -187,15 +192,13 @@ def rec_floor() -> list[str]:
         ("round, compiled agent models (ms)", "compiled_round_ms", ".1f"),
         ("/ floor", lambda r: f"{r['compiled_ratio']:.2f}x", ""),
     ]
-    return [
-        *command("python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"),
-        *grid(data[key]["rows"], columns, data["commits"][key], data["machine"]),
-    ]
+    return section_table(
+        ["python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"], columns, "rec-floor_771839d"
+    )
 
 
 # -- what each fast path gains -----------------------------------------------------------------------------------
 def compile_gain() -> list[str]:
-    data = load("throughput.json")
     columns: list[Column] = [
         ("algo", algo, None),
         ("task", "task", None),
@@ -206,13 +209,14 @@ def compile_gain() -> list[str]:
         ("gain", lambda r: f"{r['eager_models_ms'] / r['compiled_models_ms']:.1f}x", ""),
         ("compile (s)", "compile_s", ".1f"),
     ]
-    return [
-        *command(
+    return section_table(
+        [
             "TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) \\",
             "    python benchmarks/throughput.py compile --algos maddpg,rec_maddpg --repeats 10",
-        ),
-        *grid(data["compile"]["rows"], columns, data["commits"]["compile"], data["machine"]),
-    ]
+        ],
+        columns,
+        "compile",
+    )
 
 
 def batched_networks() -> list[str]:
@@ -259,21 +263,16 @@ def narrow_layers() -> list[str]:
 
 
 def batches_on_device() -> list[str]:
-    data = load("throughput.json")
     columns: list[Column] = [
         ("algo", algo, None),
         ("main batch (ms)", "main_ms", ".2f"),
         ("20 agent-model batches (ms)", "models_ms", ".2f"),
         ("update round (ms)", "round_ms", ".1f"),
     ]
-    return [
-        *command("python benchmarks/throughput.py sampling --repeats 40"),
-        *grid(data["sampling"]["rows"], columns, data["commits"]["sampling"], data["machine"]),
-    ]
+    return section_table(["python benchmarks/throughput.py sampling --repeats 40"], columns, "sampling")
 
 
 def threads() -> list[str]:
-    data = load("throughput.json")
     columns: list[Column] = [
         ("algo", algo, None),
         ("task", "task", None),
@@ -283,17 +282,17 @@ def threads() -> list[str]:
         ("2 threads (s)", lambda r: r["chunk_s"]["2"], ".2f"),
         ("gain", lambda r: f"{r['chunk_s']['1'] / r['chunk_s']['2']:.2f}x", ""),
     ]
-    return [
-        *command(
+    return section_table(
+        [
             "python benchmarks/throughput.py threads --algos maddpg,rec_maddpg --tasks speaker_listener,spread \\",
             "    --repeats 3",
-        ),
-        *grid(data["threads"]["rows"], columns, data["commits"]["threads"], data["machine"]),
-    ]
+        ],
+        columns,
+        "threads",
+    )
 
 
 def recurrent_actors() -> list[str]:
-    data = load("throughput.json")
     columns: list[Column] = [
         ("task", "task", None),
         ("round, MLP actors (ms)", "mlp_round_ms", ".1f"),
@@ -302,15 +301,11 @@ def recurrent_actors() -> list[str]:
         ("act, MLP (ms)", "mlp_act_ms", ".2f"),
         ("act, recurrent (ms)", "recurrent_act_ms", ".2f"),
     ]
-    return [
-        *command("python benchmarks/throughput.py recurrent-actor --threads 1"),
-        *grid(data["recurrent-actor"]["rows"], columns, data["commits"]["recurrent-actor"], data["machine"]),
-    ]
+    return section_table(["python benchmarks/throughput.py recurrent-actor --threads 1"], columns, "recurrent-actor")
 
 
 def denormals() -> list[str]:
-    data = load("throughput_intel_xeon.json")
-    section = data["denormals"]
+    section = load("throughput_intel_xeon.json")["denormals"]
     trained = f"trained ({section['checkpoint_steps']:,} env steps)"
     columns: list[Column] = [
         ("model", lambda r: trained if r["model"] == "trained" else r["model"], None),
@@ -318,13 +313,11 @@ def denormals() -> list[str]:
         ("median round (ms)", lambda r: statistics.median(r["round_ms"]), ".1f"),
         ("rounds (ms)", lambda r: ", ".join(f"{x:.0f}" for x in r["round_ms"]), None),
     ]
-    return [
-        *command(
-            "python benchmarks/throughput.py denormals --trained <a checkpoint folder> --algo rec_maddpg \\",
-            "    --threads 2 --repeats 4",
-        ),
-        *grid(section["rows"], columns, data["commits"]["denormals"], data["machine"]),
+    command_lines = [
+        "python benchmarks/throughput.py denormals --trained <a checkpoint folder> --algo rec_maddpg \\",
+        "    --threads 2 --repeats 4",
     ]
+    return section_table(command_lines, columns, "denormals", "throughput_intel_xeon.json")
 
 
 def card_line() -> list[str]:
@@ -350,7 +343,6 @@ def card_line() -> list[str]:
 
 # -- env throughput ------------------------------------------------------------------------------------------------
 def env_throughput() -> list[str]:
-    data = load("throughput.json")
     copies = [(f"batched, {n}", f"batched_{n}", ",.0f") for n in (1, 16, 256, 1024)]
     columns: list[Column] = [
         ("task", "task", None),
@@ -358,10 +350,7 @@ def env_throughput() -> list[str]:
         *copies,
         ("batched 256 / mpe2", lambda r: f"{r['speedup_256']:.0f}x", ""),
     ]
-    return [
-        *command("python benchmarks/throughput.py env"),
-        *grid(data["env"]["rows"], columns, data["commits"].get("env"), data["machine"]),
-    ]
+    return section_table(["python benchmarks/throughput.py env"], columns, "env")
 
 
 def collect_loop() -> list[str]:
