@@ -423,6 +423,25 @@ def test_api_checks_are_clear():
         MADDPG("MlpPolicy", None)
 
 
+def test_an_evaluation_whose_folder_was_removed_stops_and_does_not_recreate_it(tmp_path):
+    # the folder removed while an evaluation runs (it is most of a short run's wall time): the evaluation's
+    # writes must not recreate it (np.savez and SB3's save would)
+    from sb3_marl.common.callbacks import EnvStepEvalCallback, OutputFolderRemovedError
+
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=2, learning_starts=50, batch_size=16, seed=0)
+    run = tmp_path / "run"
+    callback = EnvStepEvalCallback(make_vec_env("speaker_listener", n_envs=2, seed=1), 100, str(run), str(run))
+    model.learn(100, callback=callback)
+    assert sorted(os.listdir(run)) == ["best_model.zip", "evaluations.npz"]
+    import shutil
+
+    shutil.rmtree(run)
+    with pytest.raises(OutputFolderRemovedError, match="was removed during the run"):
+        model.learn(100, callback=callback, reset_num_timesteps=False)
+    assert not run.exists()
+    assert callback.evaluations_timesteps == [100, 200]  # the second evaluation ran; only its writes were refused
+
+
 def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_path):
     import shutil
 

@@ -18,6 +18,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 
+class OutputFolderRemovedError(FileNotFoundError):
+    """A folder a callback writes into was removed during the run; writing there again would recreate it."""
+
+
 def atomic_savez(path: str, **arrays: Any) -> None:
     """``np.savez`` to a temporary file, then rename: a reader never sees a half-written file."""
     tmp = f"{path}.tmp.npz"
@@ -77,6 +81,7 @@ class EnvStepEvalCallback(BaseCallback):
     :param best_model_save_path: folder of ``best_model.zip`` (none when ``None``)
     :param seed: seed of the evaluation episodes (the same episodes at every evaluation)
     :param on_eval: called with the callback after every evaluation
+    :raise OutputFolderRemovedError: from an evaluation whose output folder was removed since the first ``learn``
     """
 
     def __init__(
@@ -106,6 +111,22 @@ class EnvStepEvalCallback(BaseCallback):
         self.last_mean_reward = -np.inf
         self.last_success_rate = float("nan")
         self._evals_done = 0
+        self._folders_made = False
+
+    def _init_callback(self) -> None:
+        # once (learn() may be called chunk by chunk): a folder that goes missing later is not recreated
+        if not self._folders_made:
+            for folder in (self.log_path, self.best_model_save_path):
+                if folder is not None:
+                    os.makedirs(folder, exist_ok=True)
+            self._folders_made = True
+
+    def _check_folder(self, folder: str) -> None:
+        if not os.path.isdir(folder):
+            raise OutputFolderRemovedError(
+                f"the folder {folder} was removed during the run: the evaluation at {self.num_timesteps:,} env "
+                "steps is not written there, and the run stops"
+            )
 
     def get_state(self) -> dict[str, Any]:
         keys = ("evaluations_timesteps", "evaluations_results", "evaluations_length", "evaluations_successes")
@@ -141,8 +162,9 @@ class EnvStepEvalCallback(BaseCallback):
         mean_reward = float(result["returns"].mean())
         self.last_mean_reward = mean_reward
         self.last_success_rate = float(result["successes"].mean())
+        self._init_callback()  # where evaluate() is called before any learn()
         if self.log_path is not None:
-            os.makedirs(self.log_path, exist_ok=True)
+            self._check_folder(self.log_path)
             atomic_savez(
                 os.path.join(self.log_path, "evaluations.npz"),
                 timesteps=np.array(self.evaluations_timesteps),
@@ -165,7 +187,7 @@ class EnvStepEvalCallback(BaseCallback):
         if mean_reward > self.best_mean_reward:
             self.best_mean_reward = mean_reward
             if self.best_model_save_path is not None:
-                os.makedirs(self.best_model_save_path, exist_ok=True)
+                self._check_folder(self.best_model_save_path)
                 atomic_model_save(self.model, os.path.join(self.best_model_save_path, "best_model.zip"))
         self.logger.dump(self.num_timesteps)
         if self.on_eval is not None:

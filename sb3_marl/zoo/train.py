@@ -26,7 +26,12 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import TrainFreq
 
-from sb3_marl.common.callbacks import EnvStepEvalCallback, EpisodeCSVCallback, atomic_model_save
+from sb3_marl.common.callbacks import (
+    EnvStepEvalCallback,
+    EpisodeCSVCallback,
+    OutputFolderRemovedError,
+    atomic_model_save,
+)
 from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.common.utils import keep_freed_memory
 from sb3_marl.envs import (
@@ -541,6 +546,8 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
 
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
+    if not os.path.isdir(run_dir):  # SB3's save would recreate it
+        raise ckpt.CheckpointWriteError(f"the run folder {run_dir} was removed; the final model is not written")
     model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
     atomic_model_save(model, model_path)
     if not run.get("save_replay_buffer"):
@@ -571,7 +578,7 @@ def run_command(args: argparse.Namespace, parser: argparse.ArgumentParser, argv:
 
             return optimize(args, argv)
         return train(args, parser, argv)
-    except (UserError, ConfigError, ckpt.CheckpointWriteError) as err:
+    except (UserError, ConfigError, ckpt.CheckpointWriteError, OutputFolderRemovedError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 
