@@ -3,7 +3,7 @@ deterministic episodes, the run's evaluation seed: its seed + 10,000), once as t
 the listener receives shuffled across the 50 episodes (each episode gets another episode's message: well-formed,
 but saying nothing about this episode's goal). A listener that ignores the message scores the same both ways.
 
-    python benchmarks/listener_ablation.py /work/campaign/logs/maddpg/speaker_listener_obs0.6_s0 ...
+    python benchmarks/listener_ablation.py LOG_FOLDER/maddpg/speaker_listener_obs0.6_s0 ...
 
 Each argument is a zoo run folder holding its final model ``speaker_listener.zip`` and its ``run.yml``. The final
 model is one update round past the run's last evaluation, so its success may differ from it by an episode.
