@@ -5,7 +5,7 @@
     python benchmarks/campaign.py run -f LOG_FOLDER                  # start or resume (hours; run it with nohup)
     python benchmarks/campaign.py status -f LOG_FOLDER               # each run: finished / running, env steps
     python benchmarks/campaign.py sync -f LOG_FOLDER                 # finished runs -> docs/results/thesis/runs
-    python benchmarks/campaign.py report                         # docs/results/thesis/: report + comparison
+    python benchmarks/campaign.py report                             # docs/results/thesis/: report + comparison
 
 ``run`` is one ``sb3_marl.zoo.sweep`` over ``docs/results/thesis/campaign.yml`` (1 torch thread per run, as many
 runs as cores). Runs checkpoint every 100,000 env steps; rerunning the command resumes them. The log folder may

@@ -9,6 +9,7 @@ import glob
 import hashlib
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.common.callbacks import EnvStepEvalCallback, OutputFolderRemovedError
 from sb3_marl.envs import make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo import enjoy, sweep, train
@@ -426,15 +428,11 @@ def test_api_checks_are_clear():
 def test_an_evaluation_whose_folder_was_removed_stops_and_does_not_recreate_it(tmp_path):
     # the folder removed while an evaluation runs (it is most of a short run's wall time): the evaluation's
     # writes must not recreate it (np.savez and SB3's save would)
-    from sb3_marl.common.callbacks import EnvStepEvalCallback, OutputFolderRemovedError
-
     model = MADDPG("MlpPolicy", "speaker_listener", n_envs=2, learning_starts=50, batch_size=16, seed=0)
     run = tmp_path / "run"
     callback = EnvStepEvalCallback(make_vec_env("speaker_listener", n_envs=2, seed=1), 100, str(run), str(run))
     model.learn(100, callback=callback)
     assert sorted(os.listdir(run)) == ["best_model.zip", "evaluations.npz"]
-    import shutil
-
     shutil.rmtree(run)
     with pytest.raises(OutputFolderRemovedError, match="was removed during the run"):
         model.learn(100, callback=callback, reset_num_timesteps=False)
@@ -443,8 +441,6 @@ def test_an_evaluation_whose_folder_was_removed_stops_and_does_not_recreate_it(t
 
 
 def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_path):
-    import shutil
-
     args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "40000", "--save-freq", "2000", *FAST]
     proc = subprocess.Popen(_cli(tmp_path, *args, "--run-name", "gone"), stderr=subprocess.PIPE, text=True)
     run = tmp_path / "logs" / "maddpg" / "gone"

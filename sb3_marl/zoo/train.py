@@ -547,7 +547,9 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
     if not os.path.isdir(run_dir):  # SB3's save would recreate it
-        raise ckpt.CheckpointWriteError(f"the run folder {run_dir} was removed; the final model is not written")
+        raise OutputFolderRemovedError(
+            f"the run folder {run_dir} was removed during the run; the final model is not written"
+        )
     model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
     atomic_model_save(model, model_path)
     if not run.get("save_replay_buffer"):
