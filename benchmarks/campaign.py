@@ -303,7 +303,8 @@ def verdict(
 ) -> str:
     """Ours against the thesis: agrees / differs / not yet run (3 seeds a side needed). The direction (which
     algorithm ends higher) must be the thesis's, unless it compares none (``"any"``), and with ``levels`` both
-    algorithms' mean final success must lie in that range."""
+    algorithms' mean final success must lie in that range. Means within 0.1 of each other and not significantly
+    apart are level: neither direction."""
     if row_rec is None or row_maddpg is None or min(row_rec["n_seeds"], row_maddpg["n_seeds"]) < 3:
         return "not yet run"
     diff = row_rec["final_success"] - row_maddpg["final_success"]
@@ -325,7 +326,9 @@ def verdict(
         if significant or ours == "none":
             return "agrees"
         return f"agrees (direction; not significant: p = {p:.3g} with {seeds})"
-    return "differs"
+    if ours == "none":
+        return f"differs (level: p = {p:.3g} with {seeds})"
+    return f"differs (opposite; {'significant' if significant else 'not significant'}: p = {p:.3g} with {seeds})"
 
 
 def cmd_report(args: argparse.Namespace) -> int:

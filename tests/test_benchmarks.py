@@ -183,7 +183,11 @@ def test_campaign_verdicts():
 
     assert campaign.verdict("rec_maddpg", row(0.9, p=0.01), row(0.3)) == "agrees"
     assert campaign.verdict("rec_maddpg", row(0.9, p=0.2), row(0.3)).startswith("agrees (direction")
-    assert campaign.verdict("maddpg", row(0.9, p=0.01), row(0.3)) == "differs"
+    assert campaign.verdict("maddpg", row(0.9, p=0.01), row(0.3)) == (
+        "differs (opposite; significant: p = 0.01 with 3 and 3 seeds)"
+    )
+    assert campaign.verdict("maddpg", row(0.9, p=0.2), row(0.3)).startswith("differs (opposite; not significant")
+    assert campaign.verdict("maddpg", row(0.38, p=0.98), row(0.383)) == "differs (level: p = 0.98 with 3 and 3 seeds)"
     assert campaign.verdict("none", row(0.5, p=0.6), row(0.45)) == "agrees"
     assert campaign.verdict("rec_maddpg", row(0.9, n=2), row(0.3)) == "not yet run"
     assert campaign.verdict("rec_maddpg", None, row(0.3)) == "not yet run"
