@@ -141,6 +141,53 @@ def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys, b
         assert os.path.getsize(os.path.join(out_dir, name)) > 5000
 
 
+def _curve_run(seed: int, timesteps: np.ndarray, success: np.ndarray) -> dict:
+    return {
+        "task": "reference",
+        "algo": "maddpg",
+        "noise_kind": "act",
+        "noise_level": 5.0,
+        "seed": seed,
+        "timesteps": timesteps,
+        "success_curve": success,
+        "final_success": float(success[-1]),
+        "final_return": -float(seed),
+        "last10_success": float(success[-10:].mean()),
+        "last10_return": 0.0,
+    }
+
+
+def test_learning_curves_of_runs_with_other_evaluation_grids_are_aligned_on_env_steps(tmp_path, monkeypatch):
+    """A run evaluated every 25,000 env steps and one every 1,000 (the campaign's reference tau = 5 cell): the
+    plotted mean is over the runs' evaluations at the same env steps, not at the same evaluation index."""
+    coarse = _curve_run(0, np.array([25_024, 50_016, 75_008, 100_000]), np.array([0.1, 0.2, 0.3, 0.4]))
+    fine_steps = np.arange(1_000, 100_001, 1_000)
+    fine = _curve_run(1, fine_steps, fine_steps / 100_000)
+    plotted = []
+
+    def keep_lines(fig, path):
+        plotted.extend((line.get_xdata(), line.get_ydata()) for ax in fig.axes for line in ax.get_lines())
+        return path
+
+    monkeypatch.setattr(report, "_save", keep_lines)
+    runs = [coarse, fine]
+    report.write_figures(runs, report.summarize(runs), str(tmp_path))
+    steps, mean = plotted[0]  # the learning curve
+    np.testing.assert_array_equal(steps, [25_024, 50_016, 75_008, 100_000])
+    # the fine run's latest evaluation at or before each step: 25,000, 50,000, 75,000 and 100,000 env steps
+    np.testing.assert_allclose(mean, [(0.1 + 0.25) / 2, (0.2 + 0.5) / 2, (0.3 + 0.75) / 2, (0.4 + 1.0) / 2])
+
+    # a run that stopped early ends the grid where it ends; one that starts late gives its first evaluation
+    stopped = _curve_run(2, fine_steps[:60], fine_steps[:60] / 100_000)  # last evaluation at 60,000
+    late = _curve_run(3, np.array([40_000, 60_000, 80_000, 90_000, 100_000]), np.array([0.5, 0.6, 0.7, 0.8, 0.9]))
+    steps, curves = report.aligned_curves([coarse, fine, stopped])
+    np.testing.assert_array_equal(steps, [25_024, 50_016])
+    np.testing.assert_allclose(curves, [[0.1, 0.2], [0.25, 0.5], [0.25, 0.5]])
+    steps, curves = report.aligned_curves([late, coarse])
+    np.testing.assert_array_equal(steps, coarse["timesteps"])
+    np.testing.assert_allclose(curves, [[0.5, 0.5, 0.6, 0.9], [0.1, 0.2, 0.3, 0.4]])
+
+
 def test_bad_sweep_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         sweep.main(["--tasks", "nope", "-f", str(tmp_path)])

@@ -143,6 +143,26 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
     os.replace(tmp, os.path.join(out_dir, "report.md"))
 
 
+def aligned_curves(members: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """The runs' success curves on one grid of env steps, for a mean over seeds.
+
+    Runs may evaluate at different frequencies (every 1,000 or 25,000 env steps) or stop early, so the grid is the
+    evaluation steps of the run with the fewest, up to where every run has evaluated, and each run contributes its
+    latest evaluation at or before each step (the first evaluation where none precedes it).
+
+    :param members: runs as :func:`load_runs` gives them (``timesteps``, ``success_curve``)
+    :return: the grid of env steps, and one row of success rates per run
+    """
+    coarsest = min(members, key=lambda m: len(m["timesteps"]))
+    end = min(m["timesteps"][-1] for m in members)
+    steps = coarsest["timesteps"][coarsest["timesteps"] <= end]
+    rows = []
+    for m in members:
+        at = np.searchsorted(m["timesteps"], steps, side="right") - 1
+        rows.append(m["success_curve"][np.maximum(at, 0)])
+    return steps, np.stack(rows)
+
+
 def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_dir: str) -> list[str]:
     import matplotlib
 
@@ -160,9 +180,7 @@ def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_di
             for ax, algo in zip(axes[0], algos):
                 for level in sorted({r["noise_level"] for r in cells if r["algo"] == algo}):
                     members = [r for r in cells if r["algo"] == algo and r["noise_level"] == level]
-                    length = min(len(m["timesteps"]) for m in members)
-                    curves = np.stack([m["success_curve"][:length] for m in members])
-                    steps = members[0]["timesteps"][:length]
+                    steps, curves = aligned_curves(members)
                     bands = np.array([bootstrap_ci(c, n_resamples=CURVE_RESAMPLES)[1:] for c in curves.T])
                     label = "no noise" if level == 0 else f"{kind} {level:g}"
                     ax.plot(steps, curves.mean(axis=0), label=label)
