@@ -1,0 +1,25 @@
+task: reference
+algo: rec_maddpg
+n_timesteps: null
+seed: 5
+other_obs_sigma: null
+other_act_tau: 5.0
+n_envs: null
+hyperparams:
+- compile_agent_models:False
+conf_file: null
+env_kwargs: null
+eval_freq: 1000
+eval_episodes: 50
+save_freq: 100000
+log_folder: /work/campaign/logs_m
+tensorboard_log: null
+run_name: reference_act5_s5
+trained_agent: null
+device: null
+progress: false
+log_interval: 25000
+resume: null
+backend: auto
+threads: 1
+verbose: 0
