@@ -448,7 +448,11 @@ def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_pat
     while time.time() < deadline and not (run / "monitor.csv").exists():
         time.sleep(0.1)
     time.sleep(1.0)
-    shutil.rmtree(run)
+    # as `rm -rf` of a folder the run still writes into: a checkpoint renamed meanwhile vanishes under rmtree, or
+    # one written meanwhile keeps the folder from being removed, so remove again until it is gone
+    deadline = time.time() + 30
+    while run.exists() and time.time() < deadline:
+        shutil.rmtree(run, ignore_errors=True)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2 and "was removed" in err and "Traceback" not in err
     assert not run.exists()
