@@ -1,0 +1,25 @@
+task: spread
+algo: rec_maddpg
+n_timesteps: null
+seed: 1
+other_obs_sigma: null
+other_act_tau: 5.0
+n_envs: null
+hyperparams:
+- thesis_code_compat:True
+conf_file: null
+env_kwargs: null
+eval_freq: 1000
+eval_episodes: 50
+save_freq: 100000
+log_folder: /work/campaign/logs_code_full
+tensorboard_log: null
+run_name: spread_act5_s1
+trained_agent: null
+device: null
+progress: false
+log_interval: 25000
+resume: null
+backend: auto
+threads: 1
+verbose: 0
