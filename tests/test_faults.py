@@ -256,13 +256,12 @@ def test_a_full_disk_keeps_the_previous_checkpoint_and_says_how_much_was_needed(
     real = ckpt.save_to_pkl
     calls = []
 
-    def fill_the_disk(path, obj, *args, **kwargs):
-        calls.append(path)
+    def fill_the_disk(file, obj, *args, **kwargs):
+        calls.append(file)
         if len(calls) == 2:  # the second checkpoint's buffer: half written, then the disk is full
-            with open(path, "wb") as f:
-                f.write(b"x" * 1000)
+            file.write(b"x" * 1000)
             raise OSError(errno.ENOSPC, "No space left on device")
-        return real(path, obj, *args, **kwargs)
+        return real(file, obj, *args, **kwargs)
 
     monkeypatch.setattr(ckpt, "save_to_pkl", fill_the_disk)
     assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--run-name", "full") == 2
@@ -271,6 +270,29 @@ def test_a_full_disk_keeps_the_previous_checkpoint_and_says_how_much_was_needed(
     run = str(tmp_path / "logs" / "maddpg" / "full")
     assert not glob.glob(os.path.join(run, "*.tmp*"))
     assert ckpt.latest_checkpoint(run)[0] == 400  # the previous checkpoint is intact
+
+
+@pytest.mark.parametrize("write", ["atomic_model_save", "_atomic_pickle", "save_to_pkl"])
+def test_a_run_folder_removed_while_its_checkpoint_is_written_says_so_and_is_not_recreated(
+    tmp_path, capsys, monkeypatch, write
+):
+    """`rm -rf` of the run folder just before each file of the second checkpoint is written (the model, the
+    state, the buffer: the buffer's file is already open, so its rename finds the folder gone)."""
+    real = getattr(ckpt, write)
+    run = tmp_path / "logs" / "maddpg" / "gone"
+    calls = []
+
+    def remove_the_folder_first(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            shutil.rmtree(run)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ckpt, write, remove_the_folder_first)
+    assert zoo(tmp_path, *SHORT, "--save-freq", "400", "--run-name", "gone") == 2
+    err = capsys.readouterr().err
+    assert f"the run folder {run} was removed" in err and "cannot write" not in err and "Traceback" not in err
+    assert not run.exists()  # SB3's save of a path would have recreated it
 
 
 # -- 6. the other algorithm's file; 7. -i applies -params ----------------------------------------------------------

@@ -30,9 +30,11 @@ def atomic_savez(path: str, **arrays: Any) -> None:
 
 
 def atomic_model_save(model: Any, path: str) -> None:
-    """``model.save`` to a temporary file, then rename (``path`` ends with ``.zip``)."""
+    """``model.save`` to a temporary file, then rename (``path`` ends with ``.zip``). The file is opened here:
+    SB3's save of a path would recreate a folder removed meanwhile."""
     tmp = path[: -len(".zip")] + ".tmp.zip"
-    model.save(tmp)
+    with open(tmp, "wb") as f:
+        model.save(f)
     os.replace(tmp, path)
 
 

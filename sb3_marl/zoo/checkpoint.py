@@ -118,11 +118,15 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
         checkpoint is intact
     """
     step = int(model.num_timesteps)
+    removed = CheckpointWriteError(f"the run folder {run_dir} was removed; the run stops here and writes nothing more")
     if not os.path.isdir(run_dir):
-        raise CheckpointWriteError(f"the run folder {run_dir} was removed; the run stops here and writes nothing more")
+        raise removed
     try:
         _save_checkpoint_files(model, run_dir, step, extra, exact, keep_buffers)
     except OSError as err:
+        # a file vanishing under the write: the folder is being removed (rm -rf deletes its files first)
+        if not os.path.isdir(run_dir) or err.errno == errno.ENOENT:
+            raise removed from None
         needed = model.replay_buffer.stored_nbytes()
         raise _write_failed(err, run_dir, f"the checkpoint at {step:,} env steps", needed) from None
     return step
@@ -156,7 +160,8 @@ def _save_checkpoint_files(
     _atomic_pickle(state, state_path(run_dir, step))
     model.replay_buffer.checkpoint_step = step
     tmp = os.path.join(run_dir, BUFFER_FILE + ".tmp")
-    save_to_pkl(tmp, model.replay_buffer)
+    with open(tmp, "wb") as f:  # opened here: SB3's save of a path would recreate a removed folder
+        save_to_pkl(f, model.replay_buffer)
     current, prev = os.path.join(run_dir, BUFFER_FILE), os.path.join(run_dir, PREV_BUFFER_FILE)
     if os.path.exists(current):
         if keep_buffers >= 2:
