@@ -23,6 +23,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.common import callbacks as callbacks_module
 from sb3_marl.common.callbacks import EnvStepEvalCallback, OutputFolderRemovedError
 from sb3_marl.envs import make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
@@ -460,6 +461,26 @@ def test_an_evaluation_whose_folder_was_removed_stops_and_does_not_recreate_it(t
         model.learn(100, callback=callback, reset_num_timesteps=False)
     assert not run.exists()
     assert callback.evaluations_timesteps == [100, 200]  # the second evaluation ran; only its writes were refused
+
+
+@pytest.mark.parametrize("write", ["atomic_savez", "atomic_model_save"])
+def test_an_evaluation_folder_removed_just_before_its_write_stops_the_run_and_is_not_recreated(
+    tmp_path, monkeypatch, write
+):
+    """The folder removed after the evaluation's check and before its write (evaluations.npz, best_model.zip)."""
+    real = getattr(callbacks_module, write)
+    run = tmp_path / "run"
+
+    def remove_the_folder_first(*args, **kwargs):
+        shutil.rmtree(run, ignore_errors=True)
+        return real(*args, **kwargs)
+
+    model = MADDPG("MlpPolicy", "speaker_listener", n_envs=2, learning_starts=50, batch_size=16, seed=0)
+    callback = EnvStepEvalCallback(make_vec_env("speaker_listener", n_envs=2, seed=1), 100, str(run), str(run))
+    monkeypatch.setattr(callbacks_module, write, remove_the_folder_first)
+    with pytest.raises(OutputFolderRemovedError, match="was removed during the run"):
+        model.learn(100, callback=callback)
+    assert not run.exists()
 
 
 def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_path):

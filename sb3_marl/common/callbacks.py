@@ -123,12 +123,17 @@ class EnvStepEvalCallback(BaseCallback):
                     os.makedirs(folder, exist_ok=True)
             self._folders_made = True
 
-    def _check_folder(self, folder: str) -> None:
+    def _write_in(self, folder: str, write: Callable[[], None]) -> None:
+        removed = OutputFolderRemovedError(
+            f"the folder {folder} was removed during the run: the evaluation at {self.num_timesteps:,} env "
+            "steps is not written there, and the run stops"
+        )
         if not os.path.isdir(folder):
-            raise OutputFolderRemovedError(
-                f"the folder {folder} was removed during the run: the evaluation at {self.num_timesteps:,} env "
-                "steps is not written there, and the run stops"
-            )
+            raise removed
+        try:
+            write()
+        except FileNotFoundError:  # removed between the check and the write, or its files while it wrote
+            raise removed from None
 
     def get_state(self) -> dict[str, Any]:
         keys = ("evaluations_timesteps", "evaluations_results", "evaluations_length", "evaluations_successes")
@@ -166,13 +171,15 @@ class EnvStepEvalCallback(BaseCallback):
         self.last_success_rate = float(result["successes"].mean())
         self._init_callback()  # where evaluate() is called before any learn()
         if self.log_path is not None:
-            self._check_folder(self.log_path)
-            atomic_savez(
-                os.path.join(self.log_path, "evaluations.npz"),
-                timesteps=np.array(self.evaluations_timesteps),
-                results=np.array(self.evaluations_results),
-                ep_lengths=np.array(self.evaluations_length),
-                successes=np.array(self.evaluations_successes),
+            self._write_in(
+                self.log_path,
+                lambda: atomic_savez(
+                    os.path.join(self.log_path, "evaluations.npz"),
+                    timesteps=np.array(self.evaluations_timesteps),
+                    results=np.array(self.evaluations_results),
+                    ep_lengths=np.array(self.evaluations_length),
+                    successes=np.array(self.evaluations_successes),
+                ),
             )
         self.logger.record("eval/mean_reward", mean_reward)
         self.logger.record("eval/mean_ep_length", float(result["lengths"].mean()))
@@ -189,8 +196,8 @@ class EnvStepEvalCallback(BaseCallback):
         if mean_reward > self.best_mean_reward:
             self.best_mean_reward = mean_reward
             if self.best_model_save_path is not None:
-                self._check_folder(self.best_model_save_path)
-                atomic_model_save(self.model, os.path.join(self.best_model_save_path, "best_model.zip"))
+                best_model = os.path.join(self.best_model_save_path, "best_model.zip")
+                self._write_in(self.best_model_save_path, lambda: atomic_model_save(self.model, best_model))
         self.logger.dump(self.num_timesteps)
         if self.on_eval is not None:
             self.on_eval(self)
