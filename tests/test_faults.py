@@ -296,6 +296,23 @@ def test_a_run_folder_removed_while_its_checkpoint_is_written_says_so_and_is_not
     assert not run.exists()  # SB3's save of a path would have recreated it
 
 
+def test_a_run_folder_removed_just_before_the_final_model_is_written_says_so_and_is_not_recreated(
+    tmp_path, capsys, monkeypatch
+):
+    real = train.atomic_model_save
+    run = tmp_path / "logs" / "maddpg" / "gone"
+
+    def remove_the_folder_first(*args, **kwargs):
+        shutil.rmtree(run)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "atomic_model_save", remove_the_folder_first)
+    assert zoo(tmp_path, *SHORT, "--run-name", "gone") == 2
+    err = capsys.readouterr().err
+    assert "the final model is not written" in err and "Traceback" not in err
+    assert not run.exists()
+
+
 # -- 6. the other algorithm's file; 7. -i applies -params ----------------------------------------------------------
 def test_loading_the_other_algorithms_file_is_refused_naming_it(tmp_path, capsys):
     MADDPG("MlpPolicy", "speaker_listener", n_envs=2).save(tmp_path / "maddpg")

@@ -29,6 +29,22 @@ def atomic_savez(path: str, **arrays: Any) -> None:
     os.replace(tmp, path)
 
 
+def write_in_folder(folder: str, write: Callable[[], None], removed_message: str) -> None:
+    """Run ``write``, which writes into ``folder``, unless the folder was removed during the run; our writes open
+    their files in place, so nothing recreates it.
+
+    :raise OutputFolderRemovedError: (with ``removed_message``) the folder is gone before the write, or a file
+        vanishes under it (``rm -rf`` deletes the files first)
+    """
+    if os.path.isdir(folder):
+        try:
+            write()
+            return
+        except FileNotFoundError:
+            pass
+    raise OutputFolderRemovedError(removed_message)
+
+
 def atomic_model_save(model: Any, path: str) -> None:
     """``model.save`` to a temporary file, then rename (``path`` ends with ``.zip``). The file is opened here:
     SB3's save of a path would recreate a folder removed meanwhile."""
@@ -123,17 +139,11 @@ class EnvStepEvalCallback(BaseCallback):
                     os.makedirs(folder, exist_ok=True)
             self._folders_made = True
 
-    def _write_in(self, folder: str, write: Callable[[], None]) -> None:
-        removed = OutputFolderRemovedError(
+    def _removed(self, folder: str) -> str:
+        return (
             f"the folder {folder} was removed during the run: the evaluation at {self.num_timesteps:,} env "
             "steps is not written there, and the run stops"
         )
-        if not os.path.isdir(folder):
-            raise removed
-        try:
-            write()
-        except FileNotFoundError:  # removed between the check and the write, or its files while it wrote
-            raise removed from None
 
     def get_state(self) -> dict[str, Any]:
         keys = ("evaluations_timesteps", "evaluations_results", "evaluations_length", "evaluations_successes")
@@ -171,7 +181,7 @@ class EnvStepEvalCallback(BaseCallback):
         self.last_success_rate = float(result["successes"].mean())
         self._init_callback()  # where evaluate() is called before any learn()
         if self.log_path is not None:
-            self._write_in(
+            write_in_folder(
                 self.log_path,
                 lambda: atomic_savez(
                     os.path.join(self.log_path, "evaluations.npz"),
@@ -180,6 +190,7 @@ class EnvStepEvalCallback(BaseCallback):
                     ep_lengths=np.array(self.evaluations_length),
                     successes=np.array(self.evaluations_successes),
                 ),
+                self._removed(self.log_path),
             )
         self.logger.record("eval/mean_reward", mean_reward)
         self.logger.record("eval/mean_ep_length", float(result["lengths"].mean()))
@@ -197,7 +208,11 @@ class EnvStepEvalCallback(BaseCallback):
             self.best_mean_reward = mean_reward
             if self.best_model_save_path is not None:
                 best_model = os.path.join(self.best_model_save_path, "best_model.zip")
-                self._write_in(self.best_model_save_path, lambda: atomic_model_save(self.model, best_model))
+                write_in_folder(
+                    self.best_model_save_path,
+                    lambda: atomic_model_save(self.model, best_model),
+                    self._removed(self.best_model_save_path),
+                )
         self.logger.dump(self.num_timesteps)
         if self.on_eval is not None:
             self.on_eval(self)

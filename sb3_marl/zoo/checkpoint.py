@@ -31,7 +31,7 @@ import torch as th
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 
-from sb3_marl.common.callbacks import atomic_model_save
+from sb3_marl.common.callbacks import OutputFolderRemovedError, atomic_model_save, write_in_folder
 from sb3_marl.envs.batched import BatchedParticleVecEnv
 
 BUFFER_FILE = "replay_buffer.pkl"
@@ -118,15 +118,15 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
         checkpoint is intact
     """
     step = int(model.num_timesteps)
-    removed = CheckpointWriteError(f"the run folder {run_dir} was removed; the run stops here and writes nothing more")
-    if not os.path.isdir(run_dir):
-        raise removed
     try:
-        _save_checkpoint_files(model, run_dir, step, extra, exact, keep_buffers)
+        write_in_folder(
+            run_dir,
+            lambda: _save_checkpoint_files(model, run_dir, step, extra, exact, keep_buffers),
+            f"the run folder {run_dir} was removed; the run stops here and writes nothing more",
+        )
+    except OutputFolderRemovedError as err:
+        raise CheckpointWriteError(str(err)) from None
     except OSError as err:
-        # a file vanishing under the write: the folder is being removed (rm -rf deletes its files first)
-        if not os.path.isdir(run_dir) or err.errno == errno.ENOENT:
-            raise removed from None
         needed = model.replay_buffer.stored_nbytes()
         raise _write_failed(err, run_dir, f"the checkpoint at {step:,} env steps", needed) from None
     return step

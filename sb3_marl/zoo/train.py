@@ -31,6 +31,7 @@ from sb3_marl.common.callbacks import (
     EpisodeCSVCallback,
     OutputFolderRemovedError,
     atomic_model_save,
+    write_in_folder,
 )
 from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.common.utils import keep_freed_memory
@@ -546,12 +547,12 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
 
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
-    if not os.path.isdir(run_dir):  # SB3's save would recreate it
-        raise OutputFolderRemovedError(
-            f"the run folder {run_dir} was removed during the run; the final model is not written"
-        )
     model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
-    atomic_model_save(model, model_path)
+    write_in_folder(
+        run_dir,
+        lambda: atomic_model_save(model, model_path),
+        f"the run folder {run_dir} was removed during the run; the final model is not written",
+    )
     if not run.get("save_replay_buffer"):
         ckpt.remove_resume_files(run_dir)
     run["finished"] = True
