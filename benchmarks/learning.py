@@ -17,13 +17,11 @@ what an uninterrupted run computes) and skips finished ones. Each seed's evaluat
 from __future__ import annotations
 
 import argparse
-import contextlib
 import glob
 import json
 import os
 import sys
 import time
-from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -55,24 +53,6 @@ def result_stem(args: dict[str, Any]) -> str:
     return os.path.join(args.get("results_dir", RESULTS), name)
 
 
-@contextlib.contextmanager
-def whole_vector_action_noise(on: bool) -> Iterator[None]:
-    """Diagnosis only: the thesis code's action noise (each other agent's whole action vector resampled as one
-    simplex, item 8 of :mod:`sb3_marl.maddpg.semantics`) with every other choice of the thesis text, for the models
-    built or resumed inside the block."""
-    from sb3_marl.maddpg.semantics import ThesisText
-
-    if not on:
-        yield
-        return
-    before = ThesisText.action_noise_per_subspace
-    ThesisText.action_noise_per_subspace = False
-    try:
-        yield
-    finally:
-        ThesisText.action_noise_per_subspace = before
-
-
 def zoo_command(job: dict[str, Any], run_dir: str | None) -> list[str]:
     """The zoo's command line of a seed: ``--resume`` of its run folder, or the new run."""
     common = ["--threads", str(job["threads"]), "-v", "0"]
@@ -85,7 +65,10 @@ def zoo_command(job: dict[str, Any], run_dir: str | None) -> list[str]:
     if job.get("other_act_tau") is not None:
         argv += ["--other-act-tau", str(job["other_act_tau"])]
     argv += ["-f", os.path.join(job["results_dir"], RUNS), "--run-name", os.path.basename(seed_stem(job))]
-    params = {"use_agent_models": job["agent_models"], "thesis_code_compat": job.get("thesis_code_compat", False)}
+    compat = job.get("thesis_code_compat", False)
+    if job.get("whole_vector_action_noise"):  # the diagnosis: the code's action-noise layout alone
+        compat = ["whole_action_noise"]
+    params = {"use_agent_models": job["agent_models"], "thesis_code_compat": compat}
     params.update(job.get("overrides") or {})
     return [*argv, *common, "-params", *(f"{key}:{value!r}" for key, value in params.items())]
 
@@ -133,8 +116,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
             return result
     run_dir = run_folder(job)
     start = time.time()
-    with whole_vector_action_noise(job.get("whole_vector_action_noise", False)):
-        code = cli.main(zoo_command(job, run_dir))
+    code = cli.main(zoo_command(job, run_dir))
     run_dir = run_folder(job)
     result.update(
         algo=job["algo"],
@@ -191,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--whole-vector-action-noise",
         action="store_true",
-        help="diagnosis: only the thesis code's action noise (one simplex per agent); result names get _wholevec",
+        help="diagnosis: only the thesis code's action noise (one simplex per agent; thesis_code_compat:"
+        "[whole_action_noise]); result names get _wholevec",
     )
     args = parser.parse_args(argv)
     from sb3_marl.common.observation_model import validate_noise

@@ -102,12 +102,11 @@ def test_a_damaged_checkpoint_is_reported(tmp_path, monkeypatch, capfd):
     assert "is damaged" in err and "the zoo exited with 2" in err
 
 
-def test_the_whole_vector_action_noise_reaches_the_model_and_only_inside_its_block():
-    from sb3_marl import MADDPG
-    from sb3_marl.maddpg.semantics import ThesisText
+def test_the_whole_vector_action_noise_is_the_code_s_item_of_the_zoo_run(tmp_path):
+    from sb3_marl.zoo.config import parse_key_values
 
-    with learning.whole_vector_action_noise(True):
-        inside = MADDPG("MlpPolicy", "spread", n_envs=1, other_act_tau=5.0, seed=0)
-    outside = MADDPG("MlpPolicy", "spread", n_envs=1, other_act_tau=5.0, seed=0)
-    assert inside.observation_model.per_subspace is False and outside.observation_model.per_subspace is True
-    assert ThesisText.action_noise_per_subspace is True
+    params = {}
+    for wholevec in (True, False):
+        argv = learning.zoo_command(job("maddpg", str(tmp_path), whole_vector_action_noise=wholevec), None)
+        params[wholevec] = parse_key_values(argv[argv.index("-params") + 1 :], "-params")["thesis_code_compat"]
+    assert params == {True: ["whole_action_noise"], False: False}

@@ -277,18 +277,20 @@ def test_all_agent_models_train_and_improve():
 
 @pytest.mark.parametrize("algo, policy", [(MADDPG, "MlpPolicy"), (RecMADDPG, "MlpLstm")])
 def test_the_semantics_object_is_chosen_once_and_survives_save_and_load(algo, policy, tmp_path):
-    from sb3_marl.maddpg.semantics import ThesisCode, ThesisText
-    from sb3_marl.rec_maddpg.semantics import RecThesisCode, RecThesisText
+    from sb3_marl.common.thesis_code_items import algorithm_items
+    from sb3_marl.maddpg.semantics import ThesisSemantics
+    from sb3_marl.rec_maddpg.semantics import RecThesisSemantics
 
-    text, code = (ThesisText, ThesisCode) if algo is MADDPG else (RecThesisText, RecThesisCode)
-    for compat, kind in ((False, text), (True, code)):
+    kind = ThesisSemantics if algo is MADDPG else RecThesisSemantics
+    for compat, items in ((False, set()), (True, set(algorithm_items(algo is RecMADDPG)))):
         model = algo(policy, "spread", n_envs=1, thesis_code_compat=compat, seed=0)
-        assert type(model.semantics) is kind
+        assert type(model.semantics) is kind and model.semantics.items == items
         assert model.get_env().thesis_code is compat  # the tasks follow the same object
         model.save(tmp_path / "m")
         loaded = algo.load(tmp_path / "m", env="spread")
-        assert type(loaded.semantics) is kind and loaded.get_env().thesis_code is compat
-    with pytest.raises(ValueError, match="thesis_code_compat must be True or False, got 'yes'"):
+        assert type(loaded.semantics) is kind and loaded.semantics.items == items
+        assert loaded.get_env().thesis_code is compat
+    with pytest.raises(ValueError, match="thesis_code_compat: unknown name 'yes'"):
         algo(policy, "spread", n_envs=1, thesis_code_compat="yes")
 
 

@@ -11,6 +11,8 @@ import sb3_marl
 LIBRARY = pathlib.Path(sb3_marl.__file__).parent
 #: where the flag may decide something: the one place that turns it into the semantics object
 CHOOSER = ("maddpg/maddpg.py", "make_semantics")
+#: where a run's selection is data, not a choice of behaviour: the report labels the runs of a selection as an arm
+LABELS = (("zoo/report.py", "load_runs"),)
 #: calls that turn the flag into the semantics object (or ask it about the tasks)
 CONVERTERS = ("make_semantics", "thesis_code_tasks_of")
 
@@ -57,7 +59,7 @@ def test_no_module_outside_the_semantics_branches_on_thesis_code_compat():
         if relative.endswith("semantics.py"):
             continue
         for line, function in branches_on_the_flag(ast.parse(path.read_text())):
-            if (relative, function) != CHOOSER:
+            if (relative, function) != CHOOSER and (relative, function) not in LABELS:
                 offending.append(f"{relative}:{line} ({function})")
     assert not offending, f"branches on thesis_code_compat outside the semantics objects: {offending}"
 

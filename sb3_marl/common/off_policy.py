@@ -217,9 +217,9 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         vec_env = cls._wrap_env_object(env, n_envs, seed)
         if thesis_code and _env_attr(vec_env, "thesis_code") is False:
             warnings.warn(
-                f"{cls.__name__} with thesis_code_compat=True on a thesis task built as the thesis text has it: "
-                "pass the task name (the thesis code's version of the task is then built), or build the env with "
-                "thesis_code=True (docs/deviations.md, Tasks)",
+                f"{cls.__name__} with the thesis code's tasks (thesis_code_compat) on a thesis task built as the "
+                "thesis text has it: pass the task name (the thesis code's version of the task is then built), or "
+                "build the env with thesis_code=True (docs/deviations.md, Tasks)",
                 stacklevel=3,
             )
         return vec_env

@@ -33,7 +33,7 @@ from sb3_marl.common.stacked import StackedMLP
 from sb3_marl.common.utils import flush_denormals, keep_freed_memory
 from sb3_marl.maddpg.agent_models import AgentModels
 from sb3_marl.maddpg.policies import CRITIC_INPUTS, MADDPGPolicy, MlpPolicy
-from sb3_marl.maddpg.semantics import ThesisCode, ThesisText
+from sb3_marl.maddpg.semantics import ThesisSemantics
 
 
 class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
@@ -64,8 +64,10 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param model_batch_size: agent-model batch size
     :param model_window: agent models train on the most recent ``model_window`` transitions
     :param model_entropy_coef: entropy bonus of the agent-model loss (lambda of eq 2.27)
-    :param thesis_code_compat: the thesis code's semantics instead of the thesis text's (docs/deviations.md): its
-        algorithm and, for a thesis task given by name, its tasks (``thesis_code=True`` of the task)
+    :param thesis_code_compat: the thesis code's items instead of the thesis text's choices (docs/deviations.md):
+        ``True`` all of them (its algorithm, its noise and, for a thesis task given by name, its tasks:
+        ``thesis_code=True`` of the task), ``False`` none, or a name or list of names of items and groups
+        (``["noise", "tasks"]``; :mod:`sb3_marl.common.thesis_code_items`)
     :param policy_kwargs: passed to the policy (``net_arch``, ``activation_fn``, ``box_noise_std``)
     :param max_episode_steps: the longest episode the env runs (the time axis of the episodic replay storage);
         default: the env's own limit (``max_cycles``, or a ``max_episode_steps`` attribute), required where it has none
@@ -93,9 +95,9 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "Mlp": MlpPolicy}
     policy: MADDPGPolicy
     replay_buffer: MultiAgentReplayBuffer
-    #: the thesis text's and the thesis code's semantics (``thesis_code_compat``), :mod:`sb3_marl.maddpg.semantics`
-    semantics_classes: ClassVar[tuple[type[ThesisText], type[ThesisText]]] = (ThesisText, ThesisCode)
-    semantics: ThesisText
+    #: the thesis text's choices with the thesis code's items of ``thesis_code_compat`` (maddpg/semantics.py)
+    semantics_class: ClassVar[type[ThesisSemantics]] = ThesisSemantics
+    semantics: ThesisSemantics
 
     def __init__(
         self,
@@ -122,7 +124,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         model_batch_size: int = 64,
         model_window: int = 5000,
         model_entropy_coef: float = 1e-3,
-        thesis_code_compat: bool = False,
+        thesis_code_compat: bool | str | list[str] = False,
         policy_kwargs: dict[str, Any] | None = None,
         n_envs: int | None = None,
         max_episode_steps: int | None = None,
@@ -166,8 +168,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         self.model_batch_size = model_batch_size
         self.model_window = model_window
         self.model_entropy_coef = model_entropy_coef
-        self.thesis_code_compat = thesis_code_compat
         self.semantics = self.make_semantics(thesis_code_compat)
+        self.thesis_code_compat = self.semantics.selection  # False, True or the names of the items
         self.fast_cpu = bool(fast_cpu)
         if not isinstance(compile_agent_models, bool):
             raise ValueError(f"compile_agent_models must be True or False, got {compile_agent_models!r}")
@@ -213,19 +215,17 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
                 self.logger.record(f"train/{name}", lr)
 
     @classmethod
-    def make_semantics(cls, thesis_code_compat: bool) -> ThesisText:
-        """The object that holds every choice where the thesis text and the thesis code differ."""
-        if not isinstance(thesis_code_compat, (bool, np.bool_)):
-            raise ValueError(f"thesis_code_compat must be True or False, got {thesis_code_compat!r}")
-        text, code = cls.semantics_classes
-        return code() if thesis_code_compat else text()
+    def make_semantics(cls, thesis_code_compat: bool | str | list[str]) -> ThesisSemantics:
+        """The object that holds every choice where the thesis text and the thesis code differ (a wrong
+        ``thesis_code_compat`` raises a ValueError that lists the accepted names)."""
+        return cls.semantics_class.of(thesis_code_compat)
 
     def _thesis_code_tasks(self) -> bool:
         return self.semantics.thesis_code_tasks
 
     @classmethod
     def thesis_code_tasks_of(cls, data: dict[str, Any]) -> bool:
-        return cls.make_semantics(bool(data.get("thesis_code_compat", False))).thesis_code_tasks
+        return cls.make_semantics(data.get("thesis_code_compat", False)).thesis_code_tasks
 
     # -- the update: Algorithm 2, all agents at once (their tensors carry the agents on the first axis) -------
     def train(self, gradient_steps: int, batch_size: int) -> None:

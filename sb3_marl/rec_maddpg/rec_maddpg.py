@@ -22,9 +22,8 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_marl.common.buffers import MultiAgentSamples
 from sb3_marl.maddpg.maddpg import MADDPG
-from sb3_marl.maddpg.semantics import ThesisText
 from sb3_marl.rec_maddpg.policies import MlpLstmPolicy
-from sb3_marl.rec_maddpg.semantics import RecThesisCode, RecThesisText
+from sb3_marl.rec_maddpg.semantics import RecThesisSemantics
 
 
 class RecMADDPG(MADDPG):
@@ -35,15 +34,15 @@ class RecMADDPG(MADDPG):
     :param buffer_size: replay capacity in **episodes** (thesis: 50,000)
     :param batch_size: **episodes** per update (thesis: 256)
     :param use_agent_models: models of the other agents in the targets (Algorithm 3 uses them; default on)
-    :param thesis_code_compat: the thesis code's losses (target critic rerun from h0 over the next steps; critic
-        rerun with the substituted actions and detached states for the actor loss; actor before critic) and its
-        noise semantics (docs/deviations.md)
+    :param thesis_code_compat: the thesis code's items (docs/deviations.md), as MADDPG's plus Rec-MADDPG's own:
+        ``target_from_h0`` (target critic rerun from h0 over the next steps), ``actor_rerun_detached`` (critic rerun
+        with the substituted actions and detached states for the actor loss) and ``loss_padding``; ``True`` all
     :param kwargs: every other :class:`~sb3_marl.MADDPG` argument
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpLstmPolicy": MlpLstmPolicy, "MlpLstm": MlpLstmPolicy}
-    semantics_classes: ClassVar[tuple[type[ThesisText], type[ThesisText]]] = (RecThesisText, RecThesisCode)
-    semantics: RecThesisText
+    semantics_class: ClassVar[type[RecThesisSemantics]] = RecThesisSemantics
+    semantics: RecThesisSemantics
 
     def __init__(
         self,
@@ -57,7 +56,8 @@ class RecMADDPG(MADDPG):
         recurrent_actor = (kwargs.get("policy_kwargs") or {}).get("recurrent_actor", False)
         if recurrent_actor and not self.make_semantics(kwargs.get("thesis_code_compat", False)).recurrent_actors:
             raise ValueError(
-                "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors"
+                "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors "
+                "(a list of its items can)"
             )
         #: the recurrent actors' state while collecting, ``(h, c)`` each ``(n_agents, n_envs, H)`` (saved with the
         #: model, so that a resumed run continues its episodes); None: the learned initial state

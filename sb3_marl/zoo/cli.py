@@ -74,10 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--other-obs-sigma", type=float, default=None, help="std of the noise on others' obs")
     parser.add_argument("--other-act-tau", type=float, default=None, help="Gumbel-Softmax tau on others' actions")
     parser.add_argument("--n-envs", type=int, default=None, help="env copies (default: the YAML's)")
-    parser.add_argument("-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters")
+    parser.add_argument(
+        "-params", "--hyperparams", nargs="+", action="extend", metavar="KEY:VALUE", help="override hyperparameters"
+    )
     parser.add_argument("-conf", "--conf-file", default=None, help="own YAML file (default: zoo_configs/<algo>.yml)")
     parser.add_argument(
-        "--env-kwargs", nargs="+", metavar="KEY:VALUE", help="task arguments (an own task's factory's), e.g. N:4"
+        "--env-kwargs",
+        nargs="+",
+        action="extend",
+        metavar="KEY:VALUE",
+        help="task arguments (an own task's factory's), e.g. N:4",
     )
     parser.add_argument(
         "--gym-packages",

@@ -116,6 +116,7 @@ def constructor_types() -> dict[str, tuple[type, ...]]:
             types[name] = (str,)
         else:
             types[name] = (object,)
+    types["thesis_code_compat"] = (bool, str, list)  # all, none, or names of the thesis code's items
     return types
 
 

@@ -5,7 +5,9 @@ algorithm, noise kind, level): mean final success rate and mean final return ove
 95% confidence intervals (10,000 resamples, seeded), and Welch's t-test p-values between the algorithms, as
 ``report.md`` and ``report.csv`` (shaped like the thesis's Tables B.1-B.5), plus PNG figures: learning curves of
 the success rate per noise level with one panel per algorithm (Figures 4.1-4.4), final success vs noise level
-(Figures 4.5-4.6) and final return vs noise level (Figure B.3).
+(Figures 4.5-4.6) and final return vs noise level (Figure B.3). Runs of a selection of the thesis code's items
+(the sweep's ``thesis_code_compat`` axis) are an arm of their own beside the algorithms, e.g. ``maddpg (code:
+tasks)``, with its p-values against every other arm of the cell.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ def load_runs(sweep_dir: str) -> list[dict[str, Any]]:
                 row["run_dir"] = os.path.join(
                     sweep_dir, row["algo"], os.path.basename(os.path.normpath(row["run_dir"]))
                 )
+            if row.get("thesis_code_compat"):  # a selection of the thesis code's items: an arm of its own
+                row["algo"] = f"{row['algo']} (code: {row['thesis_code_compat']})"
             evals = os.path.join(row["run_dir"], "evaluations.npz")
             if not os.path.exists(evals):
                 continue

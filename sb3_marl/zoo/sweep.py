@@ -6,6 +6,12 @@ task, algorithm and seed. Each cell is a normal zoo run named after its paramete
 (``<log-folder>/<algo>/<task>_<noise>_s<seed>``) that can be inspected, resumed or rendered on its own. Any
 other flag is passed to every zoo run (e.g. ``-n 300000 --eval-freq 5000``).
 
+``--thesis-code-compat`` adds an axis of the thesis code's items (docs/deviations.md): selections separated by
+``;``, each a name or comma-separated names (``--thesis-code-compat "tasks;noise;noise,algorithm"``; in a grid
+file a list of selections, ``[[tasks], [noise], [noise, algorithm]]``). Each cell then runs with
+``-params thesis_code_compat:<selection>`` and is named ``<task>_<noise>_code-<names joined by +>_s<seed>``
+(``code-all`` for ``true``); ``sweep_results.csv`` records the selection.
+
 ``--skip-no-noise`` leaves out the no-noise cell. A ``--grid`` YAML file may hold
 ``groups:``, a list of grids run one after the other in that order (a campaign ordered by what its cells
 decide); within a grid, runs go seed by seed, so a sweep stopped part-way holds whole seeds of every cell.
@@ -34,6 +40,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_marl.common.thesis_code_items import select_items, selection_label
 from sb3_marl.zoo.cli import (
     ALGO_NAMES,
     BACKENDS,
@@ -51,6 +58,7 @@ COLUMNS = (
     "noise_kind",
     "noise_level",
     "seed",
+    "thesis_code_compat",
     "run_dir",
     "status",
     "final_success",
@@ -70,12 +78,20 @@ class Cell:
     noise_kind: str  # "none", "obs" (other_obs_sigma) or "act" (other_act_tau)
     noise_level: float
     seed: int
+    #: the selection of the thesis code's items the run gets as ``thesis_code_compat``; None: the grid's default
+    code_items: list[str] | bool | None = None
     results: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def compat_label(self) -> str:
+        """The selection in the run's name and the results table (``""`` when the cell has none)."""
+        return "" if self.code_items is None else selection_label(self.code_items)
 
     @property
     def name(self) -> str:
         noise = "none" if self.noise_kind == "none" else f"{self.noise_kind}{self.noise_level:g}"
-        return f"{task_folder_name(self.task)}_{noise}_s{self.seed}"
+        code = f"_code-{self.compat_label}" if self.compat_label else ""
+        return f"{task_folder_name(self.task)}_{noise}{code}_s{self.seed}"
 
     def run_dir(self, log_folder: str) -> str:
         return os.path.join(log_folder, self.algo, self.name)
@@ -86,6 +102,9 @@ class Cell:
             args += ["--other-obs-sigma", str(self.noise_level)]
         elif self.noise_kind == "act":
             args += ["--other-act-tau", str(self.noise_level)]
+        if self.code_items is not None:
+            value = yaml.safe_dump(self.code_items, default_flow_style=True).strip().removesuffix("\n...")
+            args += ["-params", f"thesis_code_compat:{value}"]
         return args
 
 
@@ -105,12 +124,21 @@ def grid(
     sigmas: list[float],
     taus: list[float],
     no_noise: bool = True,
+    compat: list[Any] | None = None,
 ) -> list[Cell]:
     """The union of a no-noise cell (unless ``no_noise`` is False), the obs-noise levels and the action-noise
-    levels, per task, algo and seed, seed by seed (all cells of seed 0 first)."""
+    levels, per task, algo, selection of the thesis code's items (``compat``; none: the default) and seed, seed by
+    seed (all cells of seed 0 first)."""
     noises = [("none", 0.0)] if no_noise else []
     noises += [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
-    return [Cell(t, a, kind, level, s) for s in seeds for t in tasks for kind, level in noises for a in algos]
+    return [
+        Cell(t, a, kind, level, s, code_items=c)
+        for s in seeds
+        for t in tasks
+        for kind, level in noises
+        for c in (compat or [None])
+        for a in algos
+    ]
 
 
 def final_figures(run_dir: str) -> tuple[float, float]:
@@ -187,6 +215,7 @@ def write_results(cells: list[Cell], path: str, kept: list[dict[str, str]] | Non
     rows = []
     for cell in cells:
         row = {k: v for k, v in asdict(cell).items() if k in COLUMNS}
+        row["thesis_code_compat"] = cell.compat_label
         row.update({k: cell.results.get(k, "") for k in COLUMNS if k not in row})
         previous = old.pop((cell.algo, cell.name), None)
         rows.append(previous if previous is not None and not cell.results else row)
@@ -219,6 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     seeds.add_argument("--n-seeds", type=int, default=None, help="seeds 0..N-1")
     parser.add_argument("--other-obs-sigma", default="", help="obs-noise levels, e.g. 0.2,0.4")
     parser.add_argument("--other-act-tau", default="", help="action-noise levels, e.g. 2,5")
+    parser.add_argument(
+        "--thesis-code-compat",
+        default=None,
+        help="selections of the thesis code's items, separated by ';' (e.g. 'tasks;noise,algorithm;true')",
+    )
     parser.add_argument("--skip-no-noise", action="store_true", help="leave out the no-noise cell")
     parser.add_argument("-f", "--log-folder", default=os.path.join("logs", "sweep"))
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
@@ -281,12 +315,22 @@ def run_ray(cells: list[Cell], args: argparse.Namespace, passthrough: list[str],
         ray.shutdown()
 
 
-GRID_KEYS = ("tasks", "algos", "seeds", "n_seeds", "other_obs_sigma", "other_act_tau", "skip_no_noise")
+GRID_KEYS = (
+    "tasks",
+    "algos",
+    "seeds",
+    "n_seeds",
+    "other_obs_sigma",
+    "other_act_tau",
+    "thesis_code_compat",
+    "skip_no_noise",
+)
 
 
 def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]:
     """A YAML grid: ``tasks``, ``algos``, ``seeds`` or ``n_seeds``, ``other_obs_sigma``, ``other_act_tau`` (lists),
-    ``skip_no_noise`` (bool) and ``zoo_args`` (a list of zoo flags passed to every run); or ``groups``, a list of
+    ``thesis_code_compat`` (a list of selections: each ``true`` or a list of names), ``skip_no_noise`` (bool) and
+    ``zoo_args`` (a list of zoo flags passed to every run); or ``groups``, a list of
     such grids (without ``zoo_args``) run in their order, beside a top-level ``zoo_args``."""
     try:
         with open(path) as f:
@@ -302,7 +346,8 @@ def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]
         return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
 
     def normalised(grid_data: dict[str, Any]) -> dict[str, Any]:
-        return {k: (v if k in ("n_seeds", "zoo_args", "skip_no_noise") else as_text(v)) for k, v in grid_data.items()}
+        kept = ("n_seeds", "zoo_args", "skip_no_noise", "thesis_code_compat")
+        return {k: (v if k in kept else as_text(v)) for k, v in grid_data.items()}
 
     if isinstance(data, dict) and "groups" in data:
         check(data, {"groups", "zoo_args"}, "a file with groups")
@@ -340,7 +385,32 @@ def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser, gym_pack
         parser.error(f"--other-act-tau levels must be > 0, got {taus}")
     if not isinstance(spec.skip_no_noise, bool):
         parser.error(f"skip_no_noise must be true or false, got {spec.skip_no_noise!r}")
-    return grid(tasks, algos, seed_list, sigmas, taus, no_noise=not spec.skip_no_noise)
+    compat = compat_selections(spec.thesis_code_compat, algos, parser)
+    return grid(tasks, algos, seed_list, sigmas, taus, no_noise=not spec.skip_no_noise, compat=compat)
+
+
+def compat_selections(value: Any, algos: list[str], parser: argparse.ArgumentParser) -> list[Any] | None:
+    """The selections of the thesis code's items of a grid (the flag's ``"a,b;c"`` or a grid file's list of
+    selections), each checked for every algorithm of the grid; None where the grid has none."""
+    if value is None or value == "":
+        return None
+    if isinstance(value, str):
+        selections: list[Any] = [
+            {"true": True, "false": False}.get(part.strip().lower(), [n.strip() for n in part.split(",") if n.strip()])
+            for part in value.split(";")
+            if part.strip()
+        ]
+    elif isinstance(value, list):
+        selections = [v if isinstance(v, (bool, list)) else [v] for v in value]
+    else:
+        selections = [value]
+    for selection in selections:
+        for algo in algos:
+            try:
+                select_items(selection, recurrent=algo != "maddpg")
+            except ValueError as err:
+                parser.error(f"thesis_code_compat of --algos {algo}: {err}")
+    return selections
 
 
 def main(argv: list[str] | None = None) -> int:

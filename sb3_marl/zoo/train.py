@@ -198,6 +198,10 @@ def resolve_hyperparams(args: argparse.Namespace) -> tuple[str, dict[str, Any], 
     hyperparams.setdefault(
         "compile_agent_models", int(hyperparams.get("n_timesteps", 1_500_000)) >= COMPILE_MIN_TIMESTEPS
     )
+    try:  # a wrong item name: one message with the accepted ones, before anything is written
+        ALGOS[algo].make_semantics(hyperparams.get("thesis_code_compat", False))
+    except ValueError as err:
+        raise UserError(str(err)) from None
     env_kwargs = dict(hyperparams.pop("env_kwargs", {}) or {})
     env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
     if args.task in THESIS_TASKS and ALGOS[algo].thesis_code_tasks_of(hyperparams):
@@ -282,6 +286,8 @@ def resolved_hyperparams(model: Any, given: dict[str, Any]) -> dict[str, Any]:
             value = value.item()
         if value is None or isinstance(value, (bool, int, float, str)):
             out[name] = value
+        elif isinstance(value, list) and all(isinstance(v, str) for v in value):  # names (thesis_code_compat)
+            out[name] = list(value)
     out["policy_kwargs"] = given.get("policy_kwargs", {})
     return out
 
