@@ -28,7 +28,7 @@ class PointerEnv(ParallelEnv):
     def __init__(self, n_targets: int = 3, max_cycles: int = 5) -> None:
         if n_targets < 2 or max_cycles < 1:
             raise ValueError(f"n_targets must be >= 2 and max_cycles >= 1, got {n_targets}, {max_cycles}")
-        self.n_targets, self.max_cycles = n_targets, max_cycles  # max_cycles: the episode length Rec-MADDPG reads
+        self.n_targets, self.max_cycles = n_targets, max_cycles  # max_cycles: the episode length both algorithms read
         self.possible_agents = ["guide", "pointer"]
         self.agents: list[str] = []
         self._observation_spaces = {

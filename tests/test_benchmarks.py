@@ -36,6 +36,7 @@ def test_timed_run_resumes_to_the_straight_run(tmp_path, algo):
     assert set(resumed["split_s"]) == set(straight["split_s"]) >= {"env", "inference", "storage", "evaluation"}
 
 
+@pytest.mark.slow
 def test_timed_run_rows_replace_only_their_own_settings(tmp_path):
     results = tmp_path / "results.json"
     other = {"algo": "rec_maddpg", "agent_models": True, "n_envs": 32, "threads": 2, "steps": 1_500_000, "wall_s": 1}
@@ -83,6 +84,7 @@ def test_code_commit_names_head_and_marks_changed_code(tmp_path, monkeypatch):
     assert machine_info.code_commit() is None
 
 
+@pytest.mark.slow
 def test_denormals_section_times_a_checkpointed_and_a_new_model_in_both_float_modes(tmp_path, capsys):
     # a checkpoint at 1,024 env steps (32 copies, as in the YAML the section builds its envs from)
     run_dir = str(tmp_path / "run")

@@ -28,6 +28,7 @@ def check_ok(result: subprocess.CompletedProcess, *expected: str) -> None:
         assert text in result.stdout, f"{text!r} not in the output:\n{result.stdout}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg", "rec_maddpg_lstm_actor"])
 def test_api_train_evaluate_save(algo, tmp_path):
     result = run_example(
@@ -48,6 +49,7 @@ def test_api_train_evaluate_save(algo, tmp_path):
     assert (tmp_path / "model.zip").is_file()
 
 
+@pytest.mark.slow
 def test_step_parallel_env_with_gif(tmp_path):
     gif = tmp_path / "episode.gif"
     result = run_example("step_parallel_env.py", "--timesteps", "300", "--gif", str(gif))
@@ -55,6 +57,7 @@ def test_step_parallel_env_with_gif(tmp_path):
     assert gif.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_noise_sweep():
     result = run_example(
         "noise_sweep.py", "--timesteps", "300", "--eval-episodes", "2", "--sigmas", "0,0.4", "--taus", "5"
@@ -66,6 +69,7 @@ def test_noise_sweep():
     assert any(line.startswith("other_act_tau    5") for line in table)
 
 
+@pytest.mark.slow
 def test_custom_pettingzoo_env():
     result = run_example("custom_pettingzoo_env.py", "--timesteps", "300", "--eval-episodes", "2")
     check_ok(

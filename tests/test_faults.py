@@ -99,6 +99,41 @@ def test_a_buffer_pickles_only_its_written_rows_and_loads_back_bit_for_bit():
             assert np.array_equal(np.asarray(x), np.asarray(y))
 
 
+def _assert_same_state(a, b, where: str = "buffer") -> None:
+    """Every attribute of two buffers equal, arrays bit for bit (dtype and shape too)."""
+    assert a.__dict__.keys() == b.__dict__.keys()
+    for key, x in a.__dict__.items():
+        y = b.__dict__[key]
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), f"{where}.{key}"
+        elif isinstance(x, list) and x and isinstance(x[0], np.ndarray):
+            assert len(x) == len(y) and all(np.array_equal(p, q) and p.dtype == q.dtype for p, q in zip(x, y)), key
+        elif isinstance(x, np.random.Generator):
+            assert x.bit_generator.state == y.bit_generator.state, f"{where}.{key}"
+        elif key == "model":
+            continue  # the observation model: rebuilt from the same settings
+        else:
+            assert type(x) is type(y) and (x == y if not hasattr(x, "__array__") else np.array_equal(x, y)), key
+
+
+@pytest.mark.parametrize("steps, buffer_size", [(8 * 60, 1_000_000), (8 * 135, 25 * 40)])
+def test_a_buffer_stopped_mid_episode_round_trips_every_row_length_and_position(steps, buffer_size):
+    """60 steps a copy: two whole episodes and 10 steps of the third in every copy, the newest rows half written
+    (and with 40 rows, a FIFO that has wrapped); the pickle must keep those rows too."""
+    model = _filled_model(steps, buffer_size=buffer_size)
+    buf = model.replay_buffer
+    running = buf.lengths[buf.lengths % 25 != 0]
+    assert len(running) == 8 and set(running.tolist()) == {10}  # the copies' episodes in progress
+    back = pickle.loads(pickle.dumps(buf, protocol=pickle.HIGHEST_PROTOCOL))
+    _assert_same_state(buf, back)
+    # and it goes on storing where it stopped: the next steps land in the same rows at the same steps
+    model.replay_buffer = back
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model.learn(8 * 5, reset_num_timesteps=False)
+    assert sorted(back.lengths[back.lengths % 25 != 0].tolist()) == [15] * 8
+
+
 def test_a_full_buffer_pickles_whole():
     model = _filled_model(800, buffer_size=25 * 40)  # 40 episode rows: the FIFO wraps
     buf = model.replay_buffer
@@ -190,6 +225,7 @@ def test_damaged_buffers_with_intact_models_are_refused_with_the_way_out(tmp_pat
 
 
 # -- 4. SIGTERM ----------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sigterm_writes_a_checkpoint_like_ctrl_c(tmp_path):
     args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "40000", "--save-freq", "0", "--eval-freq", "0"]
     proc = subprocess.Popen(_cli(tmp_path, *args, "--run-name", "term", *FAST), stderr=subprocess.PIPE, text=True)
@@ -348,6 +384,7 @@ def test_learn_warns_when_no_update_will_be_made():
         MADDPG("MlpPolicy", "speaker_listener", n_envs=8, learning_starts=100, batch_size=32).learn(400)
 
 
+@pytest.mark.slow
 def test_the_sweep_and_its_report_flag_runs_that_made_no_update(tmp_path, capsys):
     from sb3_marl.zoo import report
 
@@ -412,6 +449,7 @@ def test_an_env_without_an_episode_limit_needs_max_episode_steps():
 
 
 # -- 11. runs started together -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_runs_started_together_into_one_folder_get_their_own(tmp_path):
     args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "200", "--eval-freq", "100", "--eval-episodes", "2"]
     procs = [subprocess.Popen(_cli(tmp_path, *args), stderr=subprocess.PIPE, text=True) for _ in range(3)]
@@ -500,6 +538,7 @@ def test_an_evaluation_folder_removed_just_before_its_write_stops_the_run_and_is
     assert not run.exists()
 
 
+@pytest.mark.slow
 def test_a_run_folder_deleted_mid_run_stops_the_run_and_is_not_recreated(tmp_path):
     args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "40000", "--save-freq", "2000", *FAST]
     proc = subprocess.Popen(_cli(tmp_path, *args, "--run-name", "gone"), stderr=subprocess.PIPE, text=True)

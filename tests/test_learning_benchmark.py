@@ -55,6 +55,7 @@ def kill_after_checkpoint(monkeypatch, step: int) -> None:
     monkeypatch.setattr(ckpt, "save_checkpoint", save_then_die)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg_lstm_actor"])
 def test_a_seed_killed_after_a_checkpoint_resumes_to_the_straight_run(tmp_path, monkeypatch, algo):
     straight = learning.run_seed(job(algo, str(tmp_path / "straight")))

@@ -704,6 +704,7 @@ def test_compiled_agent_model_rounds_equal_the_eager_rounds(thesis_code_compat):
     th.testing.assert_close(last_c[2], last[2], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_a_compiled_run_trains_as_the_eager_run():
     # 7 steps a round: the graphs of the test above (compiled once per process)
     kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=7, other_act_tau=2.0)

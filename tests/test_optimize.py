@@ -44,6 +44,11 @@ def test_a_study_continues_from_its_storage_and_its_best_entry_trains(tmp_path, 
     rows = trials(tmp_path)
     assert [row["number"] for row in rows] == ["0", "1", "2"] and all(row["evaluations"] == "2" for row in rows)
     assert "the study maddpg_pointer holds 2 finished trial(s)" in capsys.readouterr().out
+    drawn = [
+        {k: v for k, v in row.items() if k not in ("number", "state", "value", "duration_s", "evaluations")}
+        for row in rows
+    ]
+    assert drawn[2] not in drawn[:2]  # the continued study (same --seed) draws anew, not trial 0's values again
     # --max-total-trials counts every call's trials
     assert tune(tmp_path, "--n-trials", "5", "--n-evaluations", "2", "--max-total-trials", "3") == 0
     assert len(trials(tmp_path)) == 3 and "0 trial(s) of 600 env steps" in capsys.readouterr().out
@@ -83,6 +88,7 @@ def test_a_pruned_trial_stops_at_its_evaluation_and_a_study_of_another_task_is_r
     assert "study 'maddpg_pointer'" in err and "start another with --study-name" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_n_jobs_runs_the_trials_in_processes_on_one_storage(tmp_path, capsys):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     assert tune(tmp_path, "--n-trials", "3", "--n-jobs", "2", "--storage", storage, "--study-name", "shared") == 0

@@ -63,7 +63,7 @@ def test_an_entry_point_and_a_registered_name_build_the_same_task():
     [
         ("no_such_module:make_env", {}, "cannot import module 'no_such_module'"),
         ("own_task:no_such_function", {}, "has no function 'no_such_function'"),
-        ("own_task:make_env", {"n_agents": 3}, "does not take the arguments ['n_agents']"),
+        ("own_task:make_env", {"n_agents": 3}, "does not take 'n_agents'"),
     ],
 )
 def test_a_bad_own_task_is_a_message_naming_it(task, kwargs, message):
@@ -101,6 +101,7 @@ def test_zoo_trains_an_entry_point_and_records_it(tmp_path, algo):
     assert set(np.unique(data["successes"])) <= {0.0, 1.0}  # the env's is_success reached the evaluation
 
 
+@pytest.mark.slow
 def test_gym_packages_register_a_task_that_the_yaml_keys_resume_and_enjoy_rebuild(tmp_path, capsys):
     conf = tmp_path / "own.yml"
     base = {"policy": "MlpPolicy", "n_envs": 4, "learning_starts": 200, "buffer_size": 2000, "train_freq": 50}
@@ -147,6 +148,7 @@ def test_gym_packages_register_a_task_that_the_yaml_keys_resume_and_enjoy_rebuil
     assert "(guide=" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_sweep_and_report_take_own_tasks(tmp_path, capsys):
     folder = str(tmp_path / "sweep")
     flags = ["--gym-packages", "own_task", "--tasks", "pointer,own_task:make_env", "--algos", "maddpg"]
@@ -168,7 +170,7 @@ def test_sweep_and_report_take_own_tasks(tmp_path, capsys):
     "args, message",
     [
         (["--task", "no_such_module:make_env"], "cannot import module 'no_such_module'"),
-        (["--task", "own_task:make_env", "--env-kwargs", "n_agents:3"], "does not take the arguments ['n_agents']"),
+        (["--task", "own_task:make_env", "--env-kwargs", "n_agents:3"], "does not take 'n_agents'"),
         (["--gym-packages", "no_such_package", "--task", "pointer"], "--gym-packages no_such_package: cannot import"),
         (["--gym-packages", "own_task", "--task", "pointr"], "unknown task 'pointr'"),
         (["--task", "pointer"], "unknown task 'pointer'"),  # not registered without --gym-packages

@@ -79,6 +79,7 @@ FAST = [
 ]
 
 
+@pytest.mark.slow
 def test_env_backend_reaches_every_run(tmp_path):
     folder = str(tmp_path / "sweep")
     args = ["--tasks", "speaker_listener", "--algos", "maddpg", "--seeds", "0", "-f", folder, "--workers", "1"]
@@ -92,6 +93,7 @@ def _results(folder):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_tiny_sweep_end_to_end_with_rerun_failure_and_report(tmp_path, capsys, backend):
     if backend == "ray":
@@ -407,6 +409,7 @@ def test_gpus_per_run_reach_ray_and_the_runs_device(tmp_path, monkeypatch, capsy
         assert excinfo.value.code == 2 and "this machine has no CUDA device" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_variant_runs_and_reports_as_an_algorithm_of_its_own(tmp_path, capsys):
     """rec_maddpg_lstm_actor (Rec-MADDPG with recurrent actors) beside rec_maddpg: its own run folders, results
     rows, report rows and test columns."""

@@ -42,6 +42,7 @@ def flushed():
 """
 
 
+@pytest.mark.slow
 def test_models_flush_denormals_in_every_torch_thread():
     result = _run_python(
         DENORMAL_PROBE

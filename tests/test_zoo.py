@@ -39,6 +39,7 @@ FAST_MADDPG = [
 ]
 
 
+@pytest.mark.slow
 def test_a_wheel_install_ships_the_hyperparameters(tmp_path):
     # Built and installed outside the repository, the zoo must still find its YAML files (package data).
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -188,6 +189,7 @@ def _checkpointed(run_dir, step: int) -> bool:
     return any(int(p.name.split("_")[2]) >= step for p in run_dir.glob("rl_model_*_steps.state.pkl"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", list(RESUME_CASES))
 def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path, algo):
     args = RESUME_CASES[algo]
@@ -216,6 +218,7 @@ def test_resume_after_kill_gives_the_results_of_a_straight_run(tmp_path, algo):
     assert "already finished" in out.stdout
 
 
+@pytest.mark.slow
 def test_ctrl_c_writes_a_checkpoint_and_the_run_continues(tmp_path):
     args = [
         "--task",

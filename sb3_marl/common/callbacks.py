@@ -7,6 +7,7 @@ multiple of the frequency, so results keep their meaning when ``n_envs`` changes
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import os
 import time
@@ -22,6 +23,19 @@ class OutputFolderRemovedError(FileNotFoundError):
     """A folder a callback writes into was removed during the run; writing there again would recreate it."""
 
 
+class OutputFolderUnwritableError(PermissionError):
+    """A folder a run writes into can no longer be written (made read-only or immutable during the run)."""
+
+
+#: what a write into a folder that can no longer be written raises
+UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def unwritable(folder: str, err: OSError) -> OutputFolderUnwritableError:
+    """The one message of a folder that cannot be written, as the zoo gives it at the start."""
+    return OutputFolderUnwritableError(f"cannot write in {folder} ({err.strerror or err})")
+
+
 def atomic_savez(path: str, **arrays: Any) -> None:
     """``np.savez`` to a temporary file, then rename: a reader never sees a half-written file."""
     tmp = f"{path}.tmp.npz"
@@ -35,6 +49,7 @@ def write_in_folder(folder: str, write: Callable[[], None], removed_message: str
 
     :raise OutputFolderRemovedError: (with ``removed_message``) the folder is gone before the write, or a file
         vanishes under it (``rm -rf`` deletes the files first)
+    :raise OutputFolderUnwritableError: the folder can no longer be written (read-only, immutable)
     """
     if os.path.isdir(folder):
         try:
@@ -42,6 +57,10 @@ def write_in_folder(folder: str, write: Callable[[], None], removed_message: str
             return
         except FileNotFoundError:
             pass
+        except OSError as err:
+            if err.errno in UNWRITABLE:
+                raise unwritable(folder, err) from None
+            raise
     raise OutputFolderRemovedError(removed_message)
 
 
@@ -264,12 +283,20 @@ class EpisodeCSVCallback(BaseCallback):
             row = [episode["r"], episode["l"], round(time.time() - self._t0, 3), k, info.get("is_success", "")]
             row += [float(x) for x in info.get("agent_returns", [])]
             self._writer.writerow(row)
-        self._file.flush()
+        self._flush()
         return True
+
+    def _flush(self) -> None:
+        try:
+            self._file.flush()
+        except OSError as err:  # e.g. the file system remounted read-only during the run
+            if err.errno in UNWRITABLE:
+                raise unwritable(os.path.dirname(self.path) or ".", err) from None
+            raise
 
     def size(self) -> int:
         if self._file is not None:
-            self._file.flush()
+            self._flush()
         return os.path.getsize(self.path) if os.path.exists(self.path) else 0
 
     @staticmethod
@@ -280,5 +307,8 @@ class EpisodeCSVCallback(BaseCallback):
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:  # its flush failed already, and said so: closing must not hide that
+                pass
             self._file = None

@@ -18,7 +18,8 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import aec_to_parallel
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -70,6 +71,14 @@ def _algorithms() -> list[type]:
     return out
 
 
+class WrongAlgorithmError(ValueError):
+    """A saved model of another algorithm (``owner``, its class) than the one loading it."""
+
+    def __init__(self, message: str, owner: type) -> None:
+        super().__init__(message)
+        self.owner = owner
+
+
 def check_saved_algorithm(cls: type, policy_class: Any, path: Any) -> None:
     """Refuse a saved model whose policy belongs to another algorithm (e.g. ``RecMADDPG.load`` of a MADDPG file).
 
@@ -84,10 +93,11 @@ def check_saved_algorithm(cls: type, policy_class: Any, path: Any) -> None:
         return
     closest = max(matching, key=lambda base: len(base.__mro__))
     if closest not in cls.policy_aliases.values():
-        owner = bases[closest].__name__
-        raise ValueError(
-            f"{path} holds a {owner} model (policy {policy_class.__name__}), not a {cls.__name__} one: "
-            f"load it with {owner}.load"
+        owner = bases[closest]
+        raise WrongAlgorithmError(
+            f"{path} holds a {owner.__name__} model (policy {policy_class.__name__}), not a {cls.__name__} one: "
+            f"load it with {owner.__name__}.load",
+            owner,
         )
 
 
@@ -226,6 +236,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
 
     @classmethod
     def _wrap_env_object(cls, env: Any, n_envs: int | None, seed: int | None) -> VecEnv:
+        if isinstance(env, AECEnv):  # PettingZoo's turn-based API: the same env, stepped in parallel
+            env = aec_to_parallel(env)
         if isinstance(env, ParallelEnv):
             if n_envs not in (None, 1):
                 raise ValueError(
@@ -244,7 +256,8 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             wrapped = env if isinstance(env, Monitor) else Monitor(env)
             return DummyVecEnv([lambda: wrapped])
         raise ValueError(
-            f"unsupported env {env!r}: give a task name, a PettingZoo ParallelEnv, a MultiAgentEnv or a VecEnv of them"
+            f"unsupported env {env!r}: give a task name, a PettingZoo ParallelEnv (or AECEnv), a MultiAgentEnv or a "
+            "VecEnv of them"
         )
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:

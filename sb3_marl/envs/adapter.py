@@ -15,7 +15,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from mpe2._mpe_utils.simple_env import SimpleEnv
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import aec_to_parallel
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_marl.envs.agents import BOX, ONEHOT, AgentSpec, agent_spec_from_parallel_env, onehot_indices
@@ -42,11 +43,14 @@ _SIMPLE_ENV_STATE = (
 class MultiAgentEnv(gym.Env):
     """A PettingZoo ``ParallelEnv`` as a single-agent gymnasium env for SB3.
 
-    :param env: the parallel environment (its agents must all stay until the episode ends)
+    :param env: the parallel environment (its agents must all stay until the episode ends); a PettingZoo
+        ``AECEnv`` is stepped in parallel through PettingZoo's ``aec_to_parallel``
     """
 
-    def __init__(self, env: ParallelEnv) -> None:
+    def __init__(self, env: ParallelEnv | AECEnv) -> None:
         super().__init__()
+        if isinstance(env, AECEnv):
+            env = aec_to_parallel(env)
         self.parallel_env = env
         self.agent_spec: AgentSpec = agent_spec_from_parallel_env(env)
         spec = self.agent_spec
@@ -176,6 +180,14 @@ class MultiAgentEnv(gym.Env):
             outer = next((w for w in _wrappers(env) if not _is_pettingzoo_wrapper(w)), env)
             raise NotImplementedError(f"{type(outer).__module__}.{type(outer).__name__} cannot save its state")
         return {"env": inner, "returns": self._episode_returns.copy(), "last_obs": copy.deepcopy(self._last_obs)}
+
+    def state_or_none(self) -> dict[str, Any] | None:
+        """:meth:`get_state`, or None for an env that cannot save its state (what a subprocess VecEnv can ask: an
+        exception there would end its worker)."""
+        try:
+            return self.get_state()
+        except (NotImplementedError, AttributeError):
+            return None
 
     def set_state(self, state: dict[str, Any]) -> None:
         if hasattr(self.parallel_env, "set_state"):

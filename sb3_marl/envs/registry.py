@@ -14,7 +14,8 @@ from typing import Any
 
 import mpe2
 from mpe2.all_modules import mpe_environments
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import aec_to_parallel
 
 from sb3_marl.envs.particle_tasks import THESIS_SCENARIOS, ParticleTaskEnv
 
@@ -56,8 +57,8 @@ def register_task(name: str, factory: Callable[..., ParallelEnv]) -> None:
 
     :param name: the task's name (not a thesis task's or an mpe2 module's; no ``/`` or ``:``)
     :param factory: a function of the task's keyword arguments (``--env-kwargs``) returning a new PettingZoo
-        ``ParallelEnv``; Rec-MADDPG needs the env to say its episode length (``max_cycles`` or
-        ``max_episode_steps``)
+        ``ParallelEnv``; both algorithms need the env to say its episode length (``max_cycles`` or
+        ``max_episode_steps``, else their ``max_episode_steps=N``): their replay storage keeps whole episodes
     """
     if not isinstance(name, str) or not name or "/" in name or ":" in name:
         raise ValueError(f"a task name must be a non-empty string without '/' or ':', got {name!r}")
@@ -163,14 +164,47 @@ def make_parallel_env(task: str, **kwargs: Any) -> ParallelEnv:
     raise ValueError(unknown_task_message(task))
 
 
+class OwnTaskBuilder:
+    """An own task's factory with its name, as a function of the task's arguments: what a subprocess VecEnv pickles
+    (a task registered by name in this process is unknown to a fresh subprocess; its factory is not)."""
+
+    def __init__(self, task: str, factory: Callable[..., ParallelEnv]) -> None:
+        self.task, self.factory = task, factory
+
+    def __call__(self, **kwargs: Any) -> ParallelEnv:
+        return _build_own_task(self.task, self.factory, kwargs)
+
+
 def _build_own_task(task: str, factory: Callable[..., ParallelEnv], kwargs: dict[str, Any]) -> ParallelEnv:
     try:
-        inspect.signature(factory).bind(**kwargs)
-    except TypeError as err:
-        raise ValueError(f"task {task!r} does not take the arguments {sorted(kwargs)} ({err})") from None
-    except ValueError:
-        pass  # no signature to check (a builtin): the call says
+        signature = inspect.signature(factory)
+    except ValueError:  # no signature to check (a builtin): the call says
+        signature = None
+    if signature is not None:
+        try:
+            signature.bind(**kwargs)
+        except TypeError as err:
+            params = signature.parameters
+            takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+            missing = [k for k in kwargs if k not in params and not takes_any]
+            if not missing:
+                raise ValueError(f"task {task!r}: {err}") from None
+            hint = (
+                "; to render it (enjoy --gif), give the factory a render_mode=None argument and pass it on to the env "
+                "(PettingZoo's convention)"
+                if "render_mode" in missing
+                else ""
+            )
+            raise ValueError(
+                f"task {task!r}: its factory {getattr(factory, '__name__', factory)}{signature} does not take "
+                f"{', '.join(map(repr, missing))}{hint}"
+            ) from None
     env = factory(**kwargs)
+    if isinstance(env, AECEnv):  # PettingZoo's turn-based API: the same env, stepped in parallel
+        env = aec_to_parallel(env)
     if not isinstance(env, ParallelEnv):
-        raise TypeError(f"task {task!r}: its factory returned {type(env).__name__}, expected a PettingZoo ParallelEnv")
+        raise TypeError(
+            f"task {task!r}: its factory returned {type(env).__name__}, expected a PettingZoo ParallelEnv (or an "
+            "AECEnv, which pettingzoo.utils.conversions.aec_to_parallel turns into one)"
+        )
     return env

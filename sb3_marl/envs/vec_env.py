@@ -7,13 +7,14 @@ from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import aec_to_parallel
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_marl.envs.adapter import MultiAgentEnv
 from sb3_marl.envs.batched import BatchedParticleVecEnv, batched_unsupported
-from sb3_marl.envs.registry import make_parallel_env
+from sb3_marl.envs.registry import OwnTaskBuilder, make_parallel_env, task_factory
 from sb3_marl.envs.wrappers import EnvWrapperSpec, parallel_env_wrapper
 
 EnvSource = str | ParallelEnv | Callable[[], ParallelEnv]
@@ -29,6 +30,8 @@ def _make_parallel(
         env = source
     elif callable(source):
         env = source(**env_kwargs)
+        if isinstance(env, AECEnv):  # PettingZoo's turn-based API: the same env, stepped in parallel
+            env = aec_to_parallel(env)
         if not isinstance(env, ParallelEnv):
             raise TypeError(f"the env factory returned {type(env).__name__}, expected a PettingZoo ParallelEnv")
     else:
@@ -65,7 +68,8 @@ def make_vec_env(
     :param task_or_env: a task name, a function returning a ParallelEnv, or one ParallelEnv (``n_envs=1``)
     :param n_envs: number of copies
     :param seed: copy ``k`` is seeded with ``seed + k`` at its first reset
-    :param vec_env_cls: ``DummyVecEnv`` or ``SubprocVecEnv``
+    :param vec_env_cls: ``DummyVecEnv`` (every copy in this process) or ``SubprocVecEnv`` (each copy in a process
+        of its own, for slow simulators; an own task's factory is sent to them, so a task registered by name works)
     :param monitor_dir: where Monitor writes its CSV files (none when ``None``)
     :param vec_env_kwargs: passed to ``vec_env_cls``
     :param backend: ``"auto"``, ``"batched"`` or ``"mpe2"``
@@ -98,6 +102,10 @@ def make_vec_env(
             "one ParallelEnv instance cannot be copied into n_envs > 1 environments; pass a task name or a "
             "function that returns a new ParallelEnv"
         )
+
+    if isinstance(task_or_env, str) and vec_env_cls is not DummyVecEnv and task_factory(task_or_env) is not None:
+        # subprocesses start afresh (forkserver, spawn): they get the own task's factory, not its registered name
+        task_or_env = OwnTaskBuilder(task_or_env, task_factory(task_or_env))
 
     def make_one(rank: int) -> Callable[[], gym.Env]:
         def _init() -> gym.Env:

@@ -8,7 +8,8 @@ the run up to the buffer's capacity (docs/zoo.md has the figures), and a finishe
 state files (what only a resume reads). Every file is
 written to a temporary name and renamed, the buffer last: the buffer names its own step, and the model and state
 files of that step are complete when the buffer is, so a crash at any moment leaves a consistent checkpoint; a
-failed write (a full disk) removes its temporary file and keeps the checkpoint before it. On resume every file is
+failed write (a full disk) removes its temporary file and what it wrote of the new checkpoint, and keeps the
+checkpoint before it. On resume every file is
 verified by reading it whole; a damaged one is reported and the newest intact checkpoint is taken instead, and a
 checkpoint whose buffer was deleted is resumed with an empty buffer, with a warning.
 """
@@ -30,8 +31,14 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from sb3_marl.common.callbacks import OutputFolderRemovedError, atomic_model_save, write_in_folder
+from sb3_marl.common.callbacks import (
+    OutputFolderRemovedError,
+    OutputFolderUnwritableError,
+    atomic_model_save,
+    write_in_folder,
+)
 from sb3_marl.envs.batched import BatchedParticleVecEnv
 
 BUFFER_FILE = "replay_buffer.pkl"
@@ -67,6 +74,15 @@ def env_states(vec_env: Any) -> list[dict[str, Any]] | dict[str, Any] | None:
     cannot save its state."""
     if isinstance(vec_env, BatchedParticleVecEnv):
         return vec_env.get_state()
+    if isinstance(vec_env, SubprocVecEnv):  # each copy in its own process: asked through the VecEnv's methods
+        inner = vec_env.env_method("state_or_none")
+        if any(state is None for state in inner):
+            return None
+        monitor = {key: vec_env.get_attr(key) for key in MONITOR_KEYS}  # the Monitor is each copy's outer env
+        return [
+            {"env": state, "monitor": {key: values[k] for key, values in monitor.items()}}
+            for k, state in enumerate(inner)
+        ]
     states = []
     for env in getattr(vec_env, "envs", []):
         if not isinstance(env, Monitor):
@@ -87,6 +103,12 @@ def set_env_states(vec_env: Any, states: list[dict[str, Any]] | dict[str, Any]) 
         return
     if isinstance(states, dict):
         raise ValueError("the checkpoint holds a batched env state; resume it with --backend batched")
+    if isinstance(vec_env, SubprocVecEnv):
+        for k, state in enumerate(states):
+            vec_env.env_method("set_state", state["env"], indices=[k])
+            for key, value in state["monitor"].items():
+                vec_env.set_attr(key, value, indices=[k])
+        return
     for env, state in zip(vec_env.envs, states):
         env.unwrapped.set_state(state["env"])
         for key, value in state["monitor"].items():
@@ -99,7 +121,10 @@ class CheckpointWriteError(Exception):
 
 def _write_failed(err: OSError, run_dir: str, what: str, needed: int) -> CheckpointWriteError:
     for tmp in glob.glob(os.path.join(run_dir, "*.tmp")) + glob.glob(os.path.join(run_dir, "*.tmp.zip")):
-        os.remove(tmp)
+        try:
+            os.remove(tmp)
+        except OSError:  # a folder that can no longer be changed holds no temporary file of ours either
+            pass
     if err.errno == errno.ENOSPC:
         free = shutil.disk_usage(run_dir).free
         return CheckpointWriteError(
@@ -118,6 +143,7 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
         checkpoint is intact
     """
     step = int(model.num_timesteps)
+    rewritten = os.path.exists(model_path(run_dir, step))  # a second checkpoint at this step (Ctrl-C at a chunk end)
     try:
         write_in_folder(
             run_dir,
@@ -126,10 +152,24 @@ def save_checkpoint(model: Any, run_dir: str, extra: dict[str, Any], exact: bool
         )
     except OutputFolderRemovedError as err:
         raise CheckpointWriteError(str(err)) from None
+    except OutputFolderUnwritableError:
+        raise
     except OSError as err:
         needed = model.replay_buffer.stored_nbytes()
+        if not rewritten:
+            _remove_unfinished_checkpoint(run_dir, step)
         raise _write_failed(err, run_dir, f"the checkpoint at {step:,} env steps", needed) from None
     return step
+
+
+def _remove_unfinished_checkpoint(run_dir: str, step: int) -> None:
+    """The model and state files of a checkpoint whose write failed before its buffer (the buffer is written last):
+    nothing of it stays, so that no resume passes over them."""
+    for path in (model_path(run_dir, step), state_path(run_dir, step)):
+        try:
+            os.remove(path)
+        except OSError:
+            pass
 
 
 def remove_resume_files(run_dir: str) -> None:
@@ -255,6 +295,12 @@ def latest_checkpoint(run_dir: str, damaged: list[str] | None = None) -> tuple[i
         damaged.extend(problems)
     for step in intact:
         if step in buffers:
+            newer = [s for s in intact if s > step]
+            if damaged is not None and newer:  # their write stopped before the buffer (a crash, a full disk)
+                damaged.append(
+                    f"the checkpoint{'s' if len(newer) > 1 else ''} at {', '.join(f'{s:,}' for s in newer)} env steps "
+                    f"{'have' if len(newer) > 1 else 'has'} no replay buffer (the write did not finish)"
+                )
             return step, buffers[step]
     buffer_files = [name for name in (BUFFER_FILE, PREV_BUFFER_FILE) if os.path.exists(os.path.join(run_dir, name))]
     if intact and not buffer_files:

@@ -1,7 +1,7 @@
 """The zoo's command line, parsed and checked before anything heavy is imported: a mistake costs no torch import.
 
-Only the standard library is imported here; the checks that need the algorithms or the tasks run in
-:mod:`sb3_marl.zoo.train`.
+Only the standard library (and :mod:`sb3_marl.zoo.params`, PyYAML) is imported here; the checks that need the
+algorithms or the tasks run in :mod:`sb3_marl.zoo.train`.
 """
 
 from __future__ import annotations
@@ -14,10 +14,17 @@ import re
 import sys
 import tempfile
 
+from sb3_marl.zoo.params import ParamError, check_params
+
 #: every ``--algo`` name: the algorithms of :data:`sb3_marl.zoo.config.ALGOS` and their variants (``VARIANTS``)
 ALGO_NAMES = ("rec_maddpg", "maddpg", "rec_maddpg_lstm_actor")
 #: env simulations (:data:`sb3_marl.envs.BACKENDS`)
 BACKENDS = ("auto", "batched", "mpe2")
+#: ``--vec-env`` (rl_zoo3's): SB3's DummyVecEnv or SubprocVecEnv for the training envs
+VEC_ENVS = ("dummy", "subproc")
+#: the ``--device`` values (torch's device strings the zoo runs on)
+DEVICE = re.compile(r"auto|cpu|mps|cuda(:\d+)?")
+DEVICE_NAMES = "auto, cpu, cuda, cuda:N, mps"
 #: the thesis tasks (:data:`sb3_marl.envs.THESIS_TASKS`)
 THESIS_TASKS = ("speaker_listener", "reference", "spread")
 SAMPLERS = ("tpe", "random")
@@ -135,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="env simulation: batched NumPy (auto: where the task has it) or mpe2 (the reference path)",
     )
     parser.add_argument(
+        "--vec-env",
+        default=None,
+        choices=VEC_ENVS,
+        help="the training envs' VecEnv (rl_zoo3's flag): dummy (all copies in this process, the default) or "
+        "subproc (each copy in a process of its own, for a slow simulator; the mpe2 path); with --resume, the "
+        "run's own unless given",
+    )
+    parser.add_argument(
         "--threads",
         type=int,
         default=None,
@@ -250,6 +265,12 @@ def check_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -
             key, sep, _ = item.partition(":")
             if not sep or not key:
                 raise UserError(f"{flag} expects key:value items, got {item!r}")
+    try:  # keys, types, schedules, policy_kwargs and the thesis code's item names, before torch is imported
+        check_params(args.hyperparams, args.algo if args.resume is None else "rec_maddpg")
+    except ParamError as err:
+        raise UserError(str(err)) from None
+    if args.device is not None and not DEVICE.fullmatch(args.device):
+        raise UserError(f"--device {args.device!r} is not a torch device; accepted: {DEVICE_NAMES}")
     if args.task is not None and args.resume is None and not plausible_task(args.task, args.gym_packages):
         raise UserError(unknown_task_line(args.task))
     if args.optimize_hyperparameters:

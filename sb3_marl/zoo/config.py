@@ -8,10 +8,8 @@ Like rl_zoo3, a file maps task names (and ``default`` for any other task) to hyp
 
 from __future__ import annotations
 
-import ast
 import inspect
 import os
-import re
 from typing import Any
 
 import yaml
@@ -20,6 +18,15 @@ from torch import nn
 from sb3_marl.envs.wrappers import parallel_env_wrapper
 from sb3_marl.maddpg import MADDPG
 from sb3_marl.rec_maddpg import RecMADDPG
+from sb3_marl.zoo.params import (
+    ACTIVATION_NAMES,
+    ParamError,
+    check_value,
+    is_schedule_string,
+    policy_kwargs_of,
+    schedule_start,
+)
+from sb3_marl.zoo.params import parse_key_values as params_parse_key_values
 
 # zoo_configs/ at the repository root, reached from the package through the link sb3_marl/zoo/hyperparams (as
 # rl_zoo3 links its hyperparams/), so that editable and wheel installs (package data) read the same files
@@ -36,25 +43,9 @@ ALGO_NAMES = (*ALGOS, *VARIANTS)
 #: policy_kwargs only Rec-MADDPG's policy takes
 RECURRENT_POLICY_KWARGS = ("lstm_hidden_size", "recurrent_actor")
 
-#: keys of a task's entry that are not constructor arguments
-RUN_KEYS: dict[str, tuple[type, ...]] = {
-    "n_timesteps": (int,),
-    "policy": (str,),
-    "n_envs": (int,),
-    "env_kwargs": (dict,),
-    "env_wrapper": (str, dict, list, type(None)),
-    "policy_kwargs": (dict, str),
-}
 #: constructor arguments the command line sets itself
 CLI_OWNED = ("policy", "env", "_init_setup_model", "tensorboard_log", "verbose", "seed", "device")
-ACTIVATIONS = {"ReLU": nn.ReLU, "Tanh": nn.Tanh, "ELU": nn.ELU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU}
-POLICY_KWARGS: dict[str, tuple[type, ...]] = {
-    "net_arch": (list,),
-    "activation_fn": (str,),
-    "box_noise_std": (int, float),
-    "lstm_hidden_size": (int,),
-    "recurrent_actor": (bool,),
-}
+ACTIVATIONS = {name: getattr(nn, name) for name in ACTIVATION_NAMES}
 
 
 class ConfigError(ValueError):
@@ -120,15 +111,6 @@ def constructor_types() -> dict[str, tuple[type, ...]]:
     return types
 
 
-#: hyperparameters that take rl_zoo3's schedule strings, ``lin_<initial value>`` (linear from it to 0)
-SCHEDULE_KEYS = ("learning_rate", "critic_learning_rate", "model_learning_rate")
-_SCHEDULE = re.compile(r"lin_([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)")
-
-
-def is_schedule_string(value: Any) -> bool:
-    return isinstance(value, str) and _SCHEDULE.fullmatch(value) is not None
-
-
 def schedule_of(value: Any) -> Any:
     """``lin_X`` as SB3's linear schedule from X to 0 over the run (rl_zoo3's ``linear_schedule``); other values
     unchanged."""
@@ -136,66 +118,28 @@ def schedule_of(value: Any) -> Any:
         return value
     from stable_baselines3.common.utils import LinearSchedule
 
-    return LinearSchedule(float(_SCHEDULE.fullmatch(value).group(1)), 0.0, 1.0)
-
-
-def _type_ok(value: Any, accepted: tuple[type, ...]) -> bool:
-    if isinstance(value, bool) and bool not in accepted:
-        return False  # YAML's true/false is not a number
-    return isinstance(value, accepted)
-
-
-def _type_names(accepted: tuple[type, ...]) -> str:
-    return " or ".join("null" if t is type(None) else t.__name__ for t in accepted)
+    return LinearSchedule(schedule_start(value), 0.0, 1.0)
 
 
 def parse_policy_kwargs(value: Any, where: str) -> dict[str, Any]:
     """A ``policy_kwargs`` mapping or rl_zoo3 string into constructor kwargs (activation names -> classes)."""
-    if isinstance(value, str):
-        try:
-            tree = ast.parse(value.strip(), mode="eval").body
-            if not (isinstance(tree, ast.Call) and isinstance(tree.func, ast.Name) and tree.func.id == "dict"):
-                raise ValueError("not a dict(...) expression")
-            if tree.args:
-                raise ValueError("positional arguments")
-            parsed: dict[str, Any] = {}
-            for kw in tree.keywords:
-                node = kw.value
-                if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "nn":
-                    parsed[kw.arg] = node.attr
-                else:
-                    parsed[kw.arg] = ast.literal_eval(node)
-        except (SyntaxError, ValueError) as err:
-            raise ConfigError(
-                f"{where}: policy_kwargs {value!r} is not a dict(key=literal, ...) expression ({err})"
-            ) from None
-        value = parsed
-    if not isinstance(value, dict):
-        raise ConfigError(f"{where}: policy_kwargs must be a mapping, got {value!r}")
-    out: dict[str, Any] = {}
-    for key, item in value.items():
-        if key not in POLICY_KWARGS:
-            raise ConfigError(f"{where}: unknown policy_kwargs key {key!r}; accepted: {sorted(POLICY_KWARGS)}")
-        if not _type_ok(item, POLICY_KWARGS[key]):
-            raise ConfigError(f"{where}: policy_kwargs {key} must be {_type_names(POLICY_KWARGS[key])}, got {item!r}")
-        if key == "net_arch" and not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in item):
-            raise ConfigError(f"{where}: policy_kwargs net_arch must be a list of positive integers, got {item!r}")
-        if key == "activation_fn":
-            name = item.removeprefix("nn.")
-            if name not in ACTIVATIONS:
-                raise ConfigError(f"{where}: unknown activation_fn {item!r}; accepted: {sorted(ACTIVATIONS)}")
-            item = ACTIVATIONS[name]
-        out[key] = item
+    try:
+        out = policy_kwargs_of(value, where)
+    except ParamError as err:
+        raise ConfigError(str(err)) from None
+    if "activation_fn" in out:
+        out["activation_fn"] = ACTIVATIONS[out["activation_fn"]]
     return out
 
 
 def validate_hyperparams(params: dict[str, Any], where: str) -> dict[str, Any]:
     """Check every key and type; returns a copy with ``policy_kwargs`` parsed."""
-    types = {**constructor_types(), **RUN_KEYS}
     out: dict[str, Any] = {}
     for key, value in params.items():
-        if key not in types:
-            raise ConfigError(f"{where}: unknown key {key!r}; accepted: {', '.join(sorted(types))}")
+        try:
+            check_value(key, value, where)
+        except ParamError as err:
+            raise ConfigError(str(err)) from None
         if key == "policy_kwargs":
             out[key] = parse_policy_kwargs(value, where)
             continue
@@ -204,16 +148,6 @@ def validate_hyperparams(params: dict[str, Any], where: str) -> dict[str, Any]:
                 parallel_env_wrapper(value)  # imports every wrapper: a bad name fails before anything is written
             except ValueError as err:
                 raise ConfigError(f"{where}: {err}") from None
-        if key in SCHEDULE_KEYS and is_schedule_string(value):
-            out[key] = value  # turned into the schedule when the model is built; recorded as given
-            continue
-        if not _type_ok(value, types[key]):
-            accepted = _type_names(types[key])
-            if key in SCHEDULE_KEYS:
-                accepted += " or 'lin_<value>' (a linear schedule)"
-            raise ConfigError(f"{where}: {key} must be {accepted}, got {value!r}")
-        if key in ("n_timesteps", "n_envs") and value < 1:
-            raise ConfigError(f"{where}: {key} must be >= 1, got {value!r}")
         out[key] = value
     return out
 
@@ -247,27 +181,10 @@ def task_hyperparams(path: str, task: str) -> dict[str, Any]:
     return validate_hyperparams(dict(data[key]), f"{path}, task {key}")
 
 
-def parse_value(text: str) -> Any:
-    """A command-line value: int, float, bool, null, a YAML list/mapping, or the string itself."""
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    if text.startswith("dict("):
-        return text
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-
-
 def parse_key_values(items: list[str] | None, what: str) -> dict[str, Any]:
-    """``["key:value", ...]`` into a dict; a missing colon is an error naming the item."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, value = item.partition(":")
-        if not sep or not key:
-            raise ConfigError(f"{what} expects key:value items, got {item!r}")
-        out[key] = parse_value(value)
-    return out
+    """``["key:value", ...]`` into a dict (:func:`sb3_marl.zoo.params.parse_key_values`), a ConfigError on a
+    missing colon."""
+    try:
+        return params_parse_key_values(items, what)
+    except ParamError as err:
+        raise ConfigError(str(err)) from None

@@ -54,9 +54,7 @@ def find_run(args: argparse.Namespace) -> str:
     if args.task is None:
         raise UserError("give --task (with --algo, --exp-id) or --folder RUN_DIR")
     import_gym_packages(args.gym_packages)
-    problem = task_problem(args.task, args.gym_packages)
-    if problem is not None:
-        raise UserError(problem)
+    # the runs are found by the task's folder name; an own task's module is imported from the run's run.yml
     folder, task = os.path.join(args.log_folder, args.algo), task_folder_name(args.task)
     ids = sorted(
         int(name.rpartition("_")[2])
@@ -64,7 +62,8 @@ def find_run(args: argparse.Namespace) -> str:
         if name.rpartition("_")[0] == task and name.rpartition("_")[2].isdigit()
     )
     if not ids:
-        raise UserError(f"no runs of {args.algo} on {args.task} in {folder}")
+        problem = task_problem(args.task, args.gym_packages)
+        raise UserError(problem if problem is not None else f"no runs of {args.algo} on {args.task} in {folder}")
     exp_id = ids[-1] if args.exp_id == 0 else args.exp_id
     if exp_id not in ids:
         raise UserError(f"no run {task}_{exp_id} in {folder}; runs: {', '.join(f'{task}_{i}' for i in ids)}")

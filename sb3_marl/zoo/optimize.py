@@ -117,15 +117,18 @@ def _storage(optuna: Any, storage: str) -> Any:
     return JournalStorage(JournalFileBackend(storage))
 
 
+def _sampler(optuna: Any, tuning: Tuning, seed: int) -> Any:
+    if tuning.sampler == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    return optuna.samplers.TPESampler(n_startup_trials=tuning.n_startup_trials, seed=seed)
+
+
 def load_study(tuning: Tuning, worker: int = 0) -> Any:
     """The study of the storage (created on the first call); a study of another task or algorithm is refused."""
     optuna = _import_optuna()
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # the trials' own lines say what happened
     seed = tuning.seed + 1000 * worker  # each process its own draws
-    if tuning.sampler == "random":
-        sampler = optuna.samplers.RandomSampler(seed=seed)
-    else:
-        sampler = optuna.samplers.TPESampler(n_startup_trials=tuning.n_startup_trials, seed=seed)
+    sampler = _sampler(optuna, tuning, seed)
     if tuning.pruner == "median":
         warmup = tuning.n_evaluations // 3  # rl_zoo3's: the first third of a trial's evaluations is never pruned
         pruner = optuna.pruners.MedianPruner(n_startup_trials=tuning.n_startup_trials, n_warmup_steps=warmup)
@@ -144,6 +147,9 @@ def load_study(tuning: Tuning, worker: int = 0) -> Any:
         raise UserError(f"--storage {tuning.storage}: {err}") from None
     except Exception as err:  # SQLAlchemy's errors (a database that cannot be opened) are none of the above
         raise UserError(f"--storage {tuning.storage}: {type(err).__name__}: {err}") from None
+    earlier = len(study.get_trials(deepcopy=False))
+    if earlier:  # a continued study: the same seed would draw its first trials' hyperparameters again
+        study.sampler = _sampler(optuna, tuning, seed + 1_000_003 * earlier)
     setup = {"task": tuning.task, "algo": tuning.label, "n_timesteps": tuning.n_timesteps, "metric": tuning.metric}
     recorded = {k: study.user_attrs[k] for k in setup if k in study.user_attrs}
     if not recorded:

@@ -90,6 +90,15 @@ def summarize(runs: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]
     return rows
 
 
+def _p_against_baseline(row: dict[str, Any], metric: str) -> float:
+    """The row's p-value against maddpg in its cell; maddpg's own row: against the one other arm, where there is
+    exactly one."""
+    tests = {k.removeprefix(f"p_{metric}_vs_"): v for k, v in row.items() if k.startswith(f"p_{metric}_vs_")}
+    if "maddpg" in tests:
+        return tests["maddpg"]
+    return next(iter(tests.values())) if len(tests) == 1 else float("nan")
+
+
 def _fmt(row: dict[str, Any], metric: str) -> str:
     return f"{row[metric]:.3f} [{row[metric + '_ci_low']:.3f}, {row[metric + '_ci_high']:.3f}]"
 
@@ -111,8 +120,13 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
     lines = [
         "# Sweep report",
         "",
-        "Mean over seeds, pivotal bootstrap 95% CI (10,000 resamples); p: Welch's t-test against the other "
-        "algorithm of the cell (-: none, one seed on a side, or both samples constant).",
+        "Mean over seeds, pivotal bootstrap 95% CI (10,000 resamples); p: Welch's t-test against maddpg in the "
+        "same cell (on maddpg's row: against the cell's other algorithm, where it has one; -: none, one seed on a "
+        "side, or both samples constant).",
+        "",
+        "Final success and final return are those of each run's last evaluation; last-10 success is the mean success "
+        "rate of each run's last 10 evaluations (steadier than one evaluation of 50 episodes), then the mean over "
+        "seeds.",
         "",
     ]
     for task in sorted({r["task"] for r in rows}):
@@ -124,8 +138,7 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in (r for r in rows if r["task"] == task):
-            p_s = next((v for k, v in r.items() if k.startswith("p_final_success_vs_")), float("nan"))
-            p_r = next((v for k, v in r.items() if k.startswith("p_final_return_vs_")), float("nan"))
+            p_s, p_r = (_p_against_baseline(r, metric) for metric in ("final_success", "final_return"))
             lines.append(
                 f"| {r['noise_kind']} | {r['noise_level']:g} | {r['algo']} | {r['n_seeds']} | "
                 f"{_fmt(r, 'final_success')} | {_fmt(r, 'final_return')} | {_fmt(r, 'last10_success')} | "

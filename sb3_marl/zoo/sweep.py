@@ -50,6 +50,7 @@ from sb3_marl.zoo.cli import (
     task_folder_name,
     task_problem,
 )
+from sb3_marl.zoo.run_lock import describe, holder_of
 
 RESULTS_FILE = "sweep_results.csv"
 COLUMNS = (
@@ -451,6 +452,13 @@ def main(argv: list[str] | None = None) -> int:
                 seen.add((cell.algo, cell.name))
                 cells.append(cell)
     args.log_folder = os.path.abspath(args.log_folder)  # the runs may start in other folders (Ray workers)
+    held = [
+        f"{run_dir} (by {describe(holder)})"
+        for run_dir in (cell.run_dir(args.log_folder) for cell in cells)
+        if run_status(run_dir) != "finished" and (holder := holder_of(run_dir)) is not None
+    ]
+    if held:  # another process writes them: the sweep would resume them beside it
+        parser.error(f"{len(held)} run folder(s) of the sweep are in use: {'; '.join(held)}")
     os.makedirs(args.log_folder, exist_ok=True)
     results_path = os.path.join(args.log_folder, RESULTS_FILE)
     kept = read_results(results_path)  # rows of other sweeps into this folder stay

@@ -22,18 +22,22 @@ import numpy as np
 import torch as th
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat, configure
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import TrainFreq
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from torch.utils.tensorboard import SummaryWriter
 
 from sb3_marl.common.callbacks import (
     EnvStepEvalCallback,
     EpisodeCSVCallback,
     OutputFolderRemovedError,
+    OutputFolderUnwritableError,
     atomic_model_save,
     write_in_folder,
 )
 from sb3_marl.common.observation_model import validate_noise
+from sb3_marl.common.off_policy import WrongAlgorithmError
 from sb3_marl.common.utils import keep_freed_memory
 from sb3_marl.envs import (
     THESIS_TASKS,
@@ -54,14 +58,11 @@ from sb3_marl.zoo.cli import (
 )
 from sb3_marl.zoo.config import (
     ALGOS,
-    RUN_KEYS,
-    SCHEDULE_KEYS,
     ConfigError,
     algo_label,
     check_algo_hyperparams,
     constructor_types,
     default_config_file,
-    is_schedule_string,
     parse_key_values,
     resolve_algo,
     schedule_of,
@@ -69,6 +70,8 @@ from sb3_marl.zoo.config import (
     validate_hyperparams,
 )
 from sb3_marl.zoo.console import ConsoleProgress, EnvStepTableOutput
+from sb3_marl.zoo.params import RUN_KEYS, SCHEDULE_KEYS, is_schedule_string
+from sb3_marl.zoo.run_lock import RunFolderInUse, RunLock
 
 #: runs of at least this many env steps compile the agent-model step unless their hyperparameters say otherwise
 COMPILE_MIN_TIMESTEPS = 300_000
@@ -110,6 +113,19 @@ def check_device(device: str | None) -> None:
         th.device(device)
     except (RuntimeError, TypeError):
         raise UserError(f"--device {device!r} is not a torch device; accepted: auto, cpu, cuda, cuda:N, mps") from None
+
+
+def tensorboard_logger(folder: str, resumed_at: int | None = None) -> Logger:
+    """SB3's logger with its TensorBoard output into ``folder``. A run resumed from its checkpoint at env step
+    ``resumed_at`` continues the curves from there: what the interrupted process logged after that step (a kill -9
+    between two checkpoints) is purged, as ``SummaryWriter(purge_step=...)`` tells TensorBoard to."""
+    if resumed_at is None:
+        return configure(folder, ["tensorboard"])
+    os.makedirs(folder, exist_ok=True)
+    output = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)  # its own writer: one with a purge step
+    output.writer = SummaryWriter(log_dir=folder, purge_step=resumed_at + 1)
+    output._is_closed = False
+    return Logger(folder=folder, output_formats=[output])
 
 
 def next_run_id(folder: str, task: str) -> int:
@@ -224,6 +240,8 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         run["hyperparams"] = validate_hyperparams(run["hyperparams"], os.path.join(run_dir, RUN_FILE))
         if args.device is not None:  # e.g. a run started on a GPU machine, continued on a CPU one
             run["device"] = args.device
+        if args.vec_env is not None:  # the same envs in one process or in subprocesses: the same numbers
+            run["vec_env"] = args.vec_env
         return run
 
     algo, hyperparams, overrides, env_kwargs = resolve_hyperparams(args)
@@ -265,6 +283,7 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "trained_agent_overrides": _yaml_safe(overrides) if args.trained_agent else {},
         "device": args.device or "cpu",
         "backend": args.backend,
+        "vec_env": args.vec_env or "dummy",
         "run_name_given": bool(args.run_name),
         "keep_buffers": args.keep_buffers,
         "save_replay_buffer": args.save_replay_buffer,
@@ -321,9 +340,10 @@ def claim_run_dir(run: dict[str, Any]) -> None:
 
 
 def write_run_files(
-    run: dict[str, Any], args: argparse.Namespace, argv: list[str], hyperparams: dict[str, Any]
+    run: dict[str, Any], args: argparse.Namespace, argv: list[str], hyperparams: dict[str, Any], locks: list[RunLock]
 ) -> None:
     claim_run_dir(run)
+    hold_run_folder(run["run_dir"], locks, argv)
     run_dir, task = run["run_dir"], task_folder_name(run["task"])
     os.makedirs(os.path.join(run_dir, task), exist_ok=True)
     _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(hyperparams))
@@ -343,6 +363,11 @@ def env_backend_line(env: Any, requested: str, env_wrapper: Any, task: str = "")
     """Which simulation a run uses, and why it is not the batched one where it was not asked for."""
     if isinstance(env, BatchedParticleVecEnv):
         return "batched backend (NumPy, all copies at once)"
+    if isinstance(env, SubprocVecEnv):
+        return (
+            f"{'the own task' if task and task_factory(task) is not None else 'mpe2'}, one process per env copy "
+            "(SubprocVecEnv, --vec-env subproc)"
+        )
     if task and task_factory(task) is not None:
         return "the own task's ParallelEnv, one per env copy (DummyVecEnv)"
     if requested == "mpe2":
@@ -374,6 +399,12 @@ def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
             given = {k: v for k, v in run.get("trained_agent_overrides", {}).items() if k not in RUN_KEYS}
             given = {k: schedule_of(v) for k, v in validate_hyperparams(given, "-params").items()}
             model = cls.load(path, env=env, device=run["device"], **given)
+        except WrongAlgorithmError as err:
+            name = next((n for n, c in ALGOS.items() if c is err.owner), err.owner.__name__)
+            raise UserError(
+                f"--trained-agent {path} holds a {err.owner.__name__} model, not a {cls.__name__} one: train it "
+                f"further with --algo {name}"
+            ) from None
         except (ValueError, KeyError, TypeError) as err:
             raise UserError(f"--trained-agent {path}: {err}") from None
         except RuntimeError as err:  # a parameter that changes the networks (use_agent_models, net_arch, ...)
@@ -398,6 +429,33 @@ def default_threads(algo: str) -> int:
 
 
 def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    """A run, new or resumed, with its folder held by this process for as long as it writes it (:mod:`run_lock`)."""
+    locks: list[RunLock] = []
+    envs: list[Any] = []
+    try:
+        return _train(args, parser, argv, locks, envs)
+    finally:
+        for env in envs:  # subprocess envs end with their workers, on every way out
+            env.close()
+        for lock in locks:
+            lock.release()
+
+
+def hold_run_folder(run_dir: str, locks: list[RunLock], argv: list[str]) -> None:
+    """Lock ``run_dir`` for this process (a UserError naming the holder when another one has it)."""
+    lock = RunLock(run_dir, command="python -m sb3_marl.zoo " + " ".join(shlex.quote(a) for a in argv))
+    try:
+        note = lock.acquire()
+    except RunFolderInUse as err:
+        raise UserError(str(err)) from None
+    locks.append(lock)
+    if note:
+        print(note, file=sys.stderr)
+
+
+def _train(
+    args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str], locks: list[RunLock], envs: list[Any]
+) -> int:
     check_device(args.device)
     if args.threads is not None:
         th.set_num_threads(args.threads)
@@ -407,8 +465,16 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         th.set_num_threads(default_threads(run["algo"]))
     run_dir, task, algo = run["run_dir"], run["task"], run["algo"]
     if run.get("finished"):
-        print(f"run {run_dir} is already finished; nothing to do")
+        more = f" (-n {args.n_timesteps:,} is not added to a finished run)" if args.n_timesteps is not None else ""
+        model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
+        print(
+            f"run {run_dir} is already finished; nothing to do{more}. To train it further, start a run from its "
+            f"model: python -m sb3_marl.zoo{''.join(' --gym-packages ' + m for m in run.get('gym_packages') or [])} "
+            f"--algo {run.get('label', algo)} --task {task} -i {model_path} -n N (with the run's other flags)"
+        )
         return 0
+    if args.resume is not None:  # before anything of the run is read or written
+        hold_run_folder(run_dir, locks, argv)
     hp = run["hyperparams"]
     total = int(hp.get("n_timesteps", 1_500_000))
     n_envs = int(hp.get("n_envs", 1))
@@ -431,8 +497,14 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     try:
         backend = run.get("backend", "mpe2")  # runs written before the batched backend used mpe2
         env_options = dict(backend=backend, env_wrapper=hp.get("env_wrapper"), **run["env_kwargs"])
-        env = make_vec_env(task, n_envs=n_envs, seed=None if found else run["seed"], **env_options)
+        vec_env_cls = SubprocVecEnv if run.get("vec_env") == "subproc" else DummyVecEnv
+        env = make_vec_env(
+            task, n_envs=n_envs, seed=None if found else run["seed"], vec_env_cls=vec_env_cls, **env_options
+        )
+        envs.append(env)
         eval_env = make_vec_env(task, n_envs=run["eval_episodes"], **env_options) if run["eval_freq"] > 0 else None
+        if eval_env is not None:
+            envs.append(eval_env)
     except (ValueError, TypeError) as err:
         raise UserError(str(err)) from None
 
@@ -456,10 +528,16 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         run["total_timesteps"] = int(model.num_timesteps) + total
         run["device_used"] = str(model.device)  # what "auto" (or a missing GPU) resolved to
         if not resuming:
-            write_run_files(run, args, argv, resolved_hyperparams(model, run["hyperparams"]))
+            write_run_files(run, args, argv, resolved_hyperparams(model, run["hyperparams"]), locks)
             run_dir = run["run_dir"]  # the folder it claimed (the next <task>_<N> if another run took this one)
         save_run_file(run)
     total = int(run.get("total_timesteps", total))
+    if str(run["device"]).startswith("cuda") and model.device.type != "cuda" and args.verbose >= 0:
+        print(
+            f"warning: --device {run['device']}: torch sees no CUDA device here, so the run goes on on the CPU "
+            "(SB3's fallback)",
+            file=sys.stderr,
+        )
     if model.learning_starts >= total and args.verbose >= 0:
         print(
             f"warning: the run ends at {total:,} env steps, at or before learning_starts = {model.learning_starts:,} "
@@ -468,7 +546,7 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
             file=sys.stderr,
         )
 
-    logger = configure(run["tensorboard_dir"], ["tensorboard"])
+    logger = tensorboard_logger(run["tensorboard_dir"], resumed_at=found[0] if found else None)
     table = EnvStepTableOutput(args.log_interval)
     if args.verbose >= 1:  # the console: one table per --log-interval env steps; TensorBoard gets everything
         logger.output_formats.append(table)
@@ -512,7 +590,9 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     if found and not (state["exact"] and state["envs"] is not None) and args.verbose >= 0:
         print(
             f"note: the checkpoint at {found[0]:,} env steps holds no env states (an interrupted run, or envs that "
-            "cannot save theirs, e.g. under SuperSuit wrappers): the resumed run starts new episodes",
+            "cannot save theirs, e.g. under SuperSuit wrappers): the resumed run starts new episodes. An own env "
+            "resumes exactly, mid-episode, where its ParallelEnv has get_state() and set_state(state) methods "
+            "(docs/api.md, own tasks)",
             file=sys.stderr,
         )
 
@@ -533,6 +613,13 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
             model.learn(target - model.num_timesteps, callback=callbacks, reset_num_timesteps=False, log_interval=4)
             if save_freq > 0 and model.num_timesteps < total:
                 checkpoint(exact=True)
+    except OutputFolderUnwritableError as err:  # made read-only or immutable during the run
+        kept = ckpt.checkpoint_steps(run_dir)
+        raise UserError(
+            f"{err}: the run stops at {model.num_timesteps:,} env steps"
+            + (f"; its checkpoint at {kept[0]:,} env steps is kept" if kept else "")
+            + f". Make the folder writable, then continue with: python -m sb3_marl.zoo --resume {run_dir}"
+        ) from None
     except KeyboardInterrupt as err:
         if in_main_thread:  # a second SIGTERM during the checkpoint would cut it short
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -554,11 +641,16 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     if args.verbose >= 1:
         table.finish(model.num_timesteps)
     model_path = os.path.join(run_dir, f"{task_folder_name(task)}.zip")
-    write_in_folder(
-        run_dir,
-        lambda: atomic_model_save(model, model_path),
-        f"the run folder {run_dir} was removed during the run; the final model is not written",
-    )
+    try:
+        write_in_folder(
+            run_dir,
+            lambda: atomic_model_save(model, model_path),
+            f"the run folder {run_dir} was removed during the run; the final model is not written",
+        )
+    except OutputFolderUnwritableError as err:
+        raise UserError(
+            f"{err}: the final model is not written; make the folder writable and --resume {run_dir}"
+        ) from None
     if not run.get("save_replay_buffer"):
         ckpt.remove_resume_files(run_dir)
     run["finished"] = True
@@ -573,9 +665,6 @@ def train(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
                 f"mean return {eval_cb.last_mean_reward:.2f} ({run['eval_episodes']} episodes)"
             )
         print(f"  model: {model_path}")
-    env.close()
-    if eval_env is not None:
-        eval_env.close()
     return 0
 
 
