@@ -139,6 +139,7 @@ def test_campaign_sync_restore_status_and_report(tmp_path, monkeypatch):
     thesis_dir = tmp_path / "thesis"
     monkeypatch.setattr(campaign, "THESIS_DIR", str(thesis_dir))
     monkeypatch.setattr(campaign, "RUNS", str(thesis_dir / "runs"))
+    monkeypatch.setattr(campaign, "README", str(tmp_path / "README.md"))  # no block of the repository's README
     logs = str(tmp_path / "logs")
     for seed in range(3):
         _finished_run(logs, "maddpg", f"speaker_listener_obs0.6_s{seed}", 0.25)
@@ -156,8 +157,10 @@ def test_campaign_sync_restore_status_and_report(tmp_path, monkeypatch):
     assert not (kept / "replay_buffer.pkl").exists()  # checkpoints and buffers stay out of the repository
     progress = (thesis_dir / "progress.md").read_text()
     total = len(campaign.campaign_runs(logs))  # the grid's runs (docs/results/thesis/campaign.yml)
-    assert total >= 42 and f"6 of {total} runs finished" in progress
+    assert total >= 42 and f"6 of {total} finished" in progress
     assert "| maddpg | speaker_listener_obs1_s0 | unfinished |" in progress
+    # a finished run's trajectory: success at 250k ... (the test's runs evaluate at 100k steps, success 0 then)
+    assert "| rec_maddpg | speaker_listener_obs0.6_s1 | finished |" in progress
 
     fresh = str(tmp_path / "new_machine")  # a new machine: the committed runs come back as finished
     assert campaign.restore(fresh) == 6
@@ -165,10 +168,57 @@ def test_campaign_sync_restore_status_and_report(tmp_path, monkeypatch):
 
     assert campaign.main(["report"]) == 0
     table = (thesis_dir / "comparison.md").read_text()
-    row = next(line for line in table.splitlines() if line.startswith("| speaker_listener | sigma = 0.6"))
-    assert "0.25 [" in row and "0.92 [" in row and "(3 seeds)" in row and row.endswith("| agrees |")
-    assert "| speaker_listener | sigma = 1 |" in table and "not yet run" in table
+    row = next(line for line in table.splitlines() if line.startswith("| speaker_listener | obs sigma = 0.6"))
+    assert "0.25 [" in row and "0.92 [" in row and "(3 seeds: 0.25, 0.25, 0.25)" in row and row.endswith("| agrees |")
+    assert "| speaker_listener | obs sigma = 1 |" in table and "not yet run" in table
     assert (thesis_dir / "report" / "report.md").exists()
+
+
+def test_the_thesis_reports_tables_are_those_of_its_runs():
+    """Every generated block of README.md and docs/results/thesis/README.md, and comparison.md, recomputed from the
+    committed runs: a run added or a verdict rule changed without `campaign.py report` fails here."""
+    import campaign
+
+    assert campaign.main(["report", "--check"]) == 0
+
+
+def test_report_check_names_a_stale_block_and_report_rewrites_it(tmp_path, monkeypatch, capsys):
+    import campaign
+    import thesis_tables
+
+    text = "intro\n<!-- generated: cells -->\nold\n<!-- end: cells -->\noutro\n"
+    path = tmp_path / "README.md"
+    path.write_text(text)
+    assert thesis_tables.write_blocks(str(path), {"cells": "old"}, check=True) == []
+    assert thesis_tables.write_blocks(str(path), {"cells": "new"}, check=True) == ["cells"]
+    assert path.read_text() == text  # a check writes nothing
+    assert thesis_tables.write_blocks(str(path), {"cells": "new"}, check=False) == ["cells"]
+    assert path.read_text() == "intro\n<!-- generated: cells -->\nnew\n<!-- end: cells -->\noutro\n"
+    with pytest.raises(ValueError, match="no block 'other'"):
+        thesis_tables.write_blocks(str(path), {"other": "x"}, check=True)
+    # the whole report: a stale README block makes --check exit 1 and name it
+    readme = tmp_path / "main_readme.md"
+    readme.write_text(open(campaign.README).read().replace("| task | noise | MADDPG |", "| task | noise | MADDGP |"))
+    monkeypatch.setattr(campaign, "README", str(readme))
+    capsys.readouterr()
+    assert campaign.main(["report", "--check"]) == 1
+    assert "main_readme.md: results" in capsys.readouterr().err
+
+
+def test_the_success_bound_of_table_b2_against_hand_computed_samples():
+    """Table B.2's spread p = 0.261 with MADDPG's 10 runs at 0: the largest Rec-MADDPG mean is reached by runs at
+    1.00, 0.196 and eight zeros (Welch p of that sample: 0.261); one run at 1 and nine at 0 gives p = 0.343."""
+    import thesis_tables
+    from scipy.stats import ttest_ind
+
+    bound = thesis_tables.success_bound(0.261, 10)
+    sample = [1.0, 10 * bound - 1.0] + [0.0] * 8
+    assert ttest_ind(sample, [0.0] * 10, equal_var=False).pvalue == pytest.approx(0.261, abs=5e-4)
+    assert bound == pytest.approx(0.1196, abs=5e-4)
+    assert ttest_ind([1.0] + [0.0] * 9, [0.0] * 10, equal_var=False).pvalue == pytest.approx(0.343, abs=1e-3)
+    assert thesis_tables.max_sd(0.2, 10) == pytest.approx(np.std([1, 1] + [0] * 8, ddof=1))  # two at 1: 0.42
+    # any spread of MADDPG's runs loosens the bound
+    assert thesis_tables.success_bound(0.261, 10, other_mean=0.02, other_sd=0.03) > bound
 
 
 def sweep_status(run_dir):
@@ -206,6 +256,27 @@ def test_campaign_verdicts():
         "agrees (levels; the thesis compares the two only under noise; here MADDPG higher)"
     )
     assert campaign.verdict("any", row(1.0), row(0.45), levels=spread).startswith("differs (Rec-MADDPG outside")
+    # the thesis's success test not significant: ours must not be either
+    assert campaign.verdict("none", row(0.9, p=0.01), row(0.3)).startswith("differs (Rec-MADDPG significantly higher")
+    # returns where the thesis states the better side (spread tau 5: Rec-MADDPG's, Table B.4)
+    assert campaign.THESIS[("spread", "act", 5.0)][0] == "none"
+    assert campaign.THESIS_RETURNS[("spread", "act", 5.0)] == "rec_maddpg"
+
+    def with_returns(success, ret, p_s=float("nan"), p_r=float("nan")):
+        return {**row(success, p=p_s), "final_return": ret, "p_final_return_vs_maddpg": p_r}
+
+    level = campaign.verdict(
+        "none", with_returns(0.48, -21.1, 0.97, 0.99), with_returns(0.47, -21.2), None, "rec_maddpg"
+    )
+    assert (
+        level == "differs (returns level: p = 0.99 with 3 and 3 seeds; the thesis: Rec-MADDPG's significantly better)"
+    )
+    better = campaign.verdict(
+        "none", with_returns(0.1, -8.0, 0.5, 0.001), with_returns(0.05, -20.0), None, "rec_maddpg"
+    )
+    assert better == "agrees"
+    assert campaign.short_verdict(level) == "differs: returns level"
+    assert campaign.cell_key("reference_act5_code-noise+algorithm_s2") == ("reference", "act", 5.0)
 
 
 def test_listener_ablation_shuffles_the_speakers_message_and_nothing_else():

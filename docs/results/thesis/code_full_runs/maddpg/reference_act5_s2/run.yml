@@ -36,8 +36,8 @@ env_kwargs:
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs_code_full/tensorboard/reference/MADDPG_reference_act5_s2
-tensorboard_root: /work/campaign/logs_code_full/tensorboard
+tensorboard_dir: tensorboard/reference/MADDPG_reference_act5_s2
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

@@ -34,8 +34,8 @@ env_kwargs: {}
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs_m/tensorboard/reference/MADDPG_reference_act5_s4
-tensorboard_root: /work/campaign/logs_m/tensorboard
+tensorboard_dir: tensorboard/reference/MADDPG_reference_act5_s4
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

@@ -32,8 +32,8 @@ env_kwargs: {}
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs/tensorboard/speaker_listener/MADDPG_speaker_listener_obs1_s0
-tensorboard_root: /work/campaign/logs/tensorboard
+tensorboard_dir: tensorboard/speaker_listener/MADDPG_speaker_listener_obs1_s0
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

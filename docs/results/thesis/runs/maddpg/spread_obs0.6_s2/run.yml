@@ -34,8 +34,8 @@ env_kwargs: {}
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs/tensorboard/spread/MADDPG_spread_obs0.6_s2
-tensorboard_root: /work/campaign/logs/tensorboard
+tensorboard_dir: tensorboard/spread/MADDPG_spread_obs0.6_s2
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

@@ -35,8 +35,8 @@ env_kwargs: {}
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs/tensorboard/speaker_listener/RecMADDPG_speaker_listener_act11_s0_restart1
-tensorboard_root: /work/campaign/logs/tensorboard
+tensorboard_dir: tensorboard/speaker_listener/RecMADDPG_speaker_listener_act11_s0_restart1
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

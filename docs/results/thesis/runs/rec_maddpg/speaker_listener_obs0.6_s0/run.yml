@@ -33,8 +33,8 @@ env_kwargs: {}
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-tensorboard_dir: /work/campaign/logs/tensorboard/speaker_listener/RecMADDPG_speaker_listener_obs0.6_s0
-tensorboard_root: /work/campaign/logs/tensorboard
+tensorboard_dir: tensorboard/speaker_listener/RecMADDPG_speaker_listener_obs0.6_s0
+tensorboard_root: tensorboard
 trained_agent: null
 device: cpu
 backend: auto

@@ -12,7 +12,7 @@ env_kwargs:
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-log_folder: /work/campaign/logs_code_tasks
+log_folder: .
 tensorboard_log: null
 run_name: spread_obs0.6_s0
 trained_agent: null

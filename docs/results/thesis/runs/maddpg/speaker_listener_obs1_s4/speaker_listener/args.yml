@@ -12,7 +12,7 @@ env_kwargs: null
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-log_folder: /work/campaign/logs_m
+log_folder: .
 tensorboard_log: null
 run_name: speaker_listener_obs1_s4
 trained_agent: null

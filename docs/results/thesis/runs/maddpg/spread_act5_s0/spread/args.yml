@@ -12,7 +12,7 @@ env_kwargs: null
 eval_freq: 1000
 eval_episodes: 50
 save_freq: 100000
-log_folder: /work/campaign/logs
+log_folder: .
 tensorboard_log: null
 run_name: spread_act5_s0
 trained_agent: null
