@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from toy_envs import FiveStepEnv
 
 from sb3_marl import MADDPG, RecMADDPG
-from sb3_marl.common.buffers import MultiAgentReplayBuffer
+from sb3_marl.common.buffers import FreshNoiseDraws, MultiAgentReplayBuffer, NoiseDraws
 from sb3_marl.common.distributions import (
     categorical_entropy_split,
     gumbel_softmax_split,
@@ -26,7 +26,7 @@ from sb3_marl.common.distributions import (
     relaxed_log_prob_split,
     softmax_split,
 )
-from sb3_marl.common.observation_model import OtherAgentsObservationModel
+from sb3_marl.common.observation_model import ActionSimplices, OtherAgentsObservationModel, WholeActionSimplex
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.maddpg import MlpPolicy
 
@@ -308,8 +308,10 @@ def test_thesis_code_compat_trains_only_the_first_model():
 def _noisy_buffer(sigma=0.5, tau=None, redraw=False, n=2000, task="spread"):
     """n env copies store one step each: rows 0..n-1, step 0."""
     spec = MultiAgentEnv(make_parallel_env(task)).agent_spec
-    model = OtherAgentsObservationModel(spec, sigma, tau, per_subspace=not redraw)
-    buf = MultiAgentReplayBuffer(2 * n, 25, spec, model, n_envs=n, seed=0, redraw_noise=redraw, recent_window=n)
+    simplices = WholeActionSimplex() if redraw else ActionSimplices()
+    model = OtherAgentsObservationModel(spec, sigma, tau, simplices=simplices)
+    draws = FreshNoiseDraws() if redraw else NoiseDraws()
+    buf = MultiAgentReplayBuffer(2 * n, 25, spec, model, n_envs=n, seed=0, noise_draws=draws, recent_window=n)
     rng = np.random.default_rng(1)
     obs = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}
     nxt = {name: rng.normal(size=(n, d)).astype(np.float32) for name, d in zip(spec.names, spec.obs_dims)}

@@ -10,28 +10,22 @@ import yaml
 from test_method import coded_buffer
 
 from sb3_marl import MADDPG, RecMADDPG
+from sb3_marl.common.buffers import FreshNoiseDraws, NoiseDraws
+from sb3_marl.common.observation_model import ActionSimplices, WholeActionSimplex
 from sb3_marl.common.thesis_code_items import GROUPS, ITEMS, REC_ITEMS, algorithm_items, select_items
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env
 from sb3_marl.maddpg.semantics import ThesisSemantics
-from sb3_marl.rec_maddpg.policies import RecurrentNet
+from sb3_marl.rec_maddpg.policies import RecurrentCritic, RecurrentCritics
 from sb3_marl.rec_maddpg.semantics import RecThesisSemantics
 
 LENGTHS = [25, 4, 10, 7, 5, 25]
 
 
-def critic_step(batch):
-    return {}
-
-
-def actor_step(batch):
-    return {}
-
-
-def trained_recurrent_critics(n: int = 2, in_dim: int = 6) -> list[RecurrentNet]:
+def trained_recurrent_critics(n: int = 2, in_dim: int = 6) -> RecurrentCritics:
     """Recurrent critics with random weights and initial states away from zero (fresh ones start at h0 = 0, where
     rerunning from h0 and branching from the episode's first state agree)."""
     th.manual_seed(1)
-    critics = [RecurrentNet(in_dim, 1, hidden_dim=8) for _ in range(n)]
+    critics = RecurrentCritics([RecurrentCritic(in_dim, hidden_dim=8) for _ in range(n)])
     for critic in critics:
         with th.no_grad():
             for p in critic.parameters():
@@ -44,7 +38,7 @@ def choices(semantics: ThesisSemantics) -> dict[str, object]:
     draw from buffers seeded alike, so equal rules give equal draws."""
     spec = MultiAgentEnv(make_parallel_env("reference")).agent_spec  # 2 sub-spaces an agent: sum != mean
     out: dict[str, object] = {
-        "actor_first": tuple(step.__name__ for step in semantics.update_order(critic_step, actor_step)),
+        "actor_first": semantics.update_order(),
         "episode_sampling": semantics.sample_transitions(coded_buffer(LENGTHS), 500).obs[0][:, 0].numpy(),
         "model_window_episodes": (
             semantics.sample_model_round(coded_buffer(LENGTHS), 3, 200, 3).obs[0][:, 0].numpy(),
@@ -55,13 +49,16 @@ def choices(semantics: ThesisSemantics) -> dict[str, object]:
         "model_temperature_one": semantics.model_temperature(0.5),
         "model_loss_mean": semantics.model_loss_scale(spec, 1),
         "first_model_only": tuple(semantics.model_pairs(3)),
-        "whole_action_noise": semantics.action_noise_per_subspace,
-        "redraw_noise": semantics.redraw_noise,
-        "tasks": semantics.thesis_code_tasks,
+        "whole_action_noise": semantics.action_simplices,
+        "redraw_noise": semantics.noise_draws,
+        "tasks": (semantics.task_kwargs("spread"), semantics.task_kwargs("simple_spread_v3")),
     }
     if semantics.recurrent:
         episodes = semantics.sample_episodes(coded_buffer(LENGTHS), 3)
-        out["loss_padding"] = (tuple(sorted(semantics.loss_padding.items())), tuple(episodes.obs[0].shape))
+        g = th.Generator().manual_seed(3)
+        x, mask = th.randn(2, 3, 7, 1, generator=g), (th.arange(7)[None, :, None] < th.tensor([7, 4, 2])[:, None, None])
+        means = tuple(semantics.loss_mean(x, mask.float(), term).numpy() for term in ("critic", "actor_q", "actor_reg"))
+        out["loss_padding"] = (*means, tuple(episodes.obs[0].shape))
         critics = trained_recurrent_critics()
         g = th.Generator().manual_seed(2)
         stored, nxt = th.randn(2, 2, 4, 7, 6, generator=g)
@@ -72,7 +69,9 @@ def choices(semantics: ThesisSemantics) -> dict[str, object]:
 
 def same(a: object, b: object) -> bool:
     if isinstance(a, tuple) and a and isinstance(a[0], np.ndarray):
-        return all(same(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, NoiseDraws):
+        return type(a) is type(b)
     if isinstance(a, np.ndarray):
         return a.shape == b.shape and bool(np.array_equal(a, b))
     return a == b
@@ -132,8 +131,9 @@ def test_a_model_wires_each_item_where_it_acts_and_keeps_it_through_save_and_loa
         model = algo(policy, "spread", n_envs=1, thesis_code_compat=selection, use_agent_models=True, seed=0)
         items = select_items(selection, algo is RecMADDPG)
         assert model.get_env().thesis_code is ("tasks" in items)
-        assert model.observation_model.per_subspace is ("whole_action_noise" not in items)
-        assert model.replay_buffer.redraw_noise is ("redraw_noise" in items)
+        simplices = WholeActionSimplex if "whole_action_noise" in items else ActionSimplices
+        assert type(model.observation_model.simplices) is simplices
+        assert type(model.replay_buffer.noise_draws) is (FreshNoiseDraws if "redraw_noise" in items else NoiseDraws)
         assert len(model._model_pairs()) == (3 if "first_model_only" in items else 6)
         model.save(tmp_path / "m")
         loaded = algo.load(tmp_path / "m", env="spread")

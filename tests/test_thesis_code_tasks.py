@@ -242,7 +242,9 @@ def test_thesis_code_compat_builds_the_code_tasks_from_a_task_name_and_warns_oth
         policy = "MlpPolicy" if algo is MADDPG else "MlpLstm"
         assert algo(policy, "spread", thesis_code_compat=True, n_envs=2).get_env().thesis_code is True
         assert algo(policy, "spread", n_envs=2).get_env().thesis_code is False
-    with pytest.warns(UserWarning, match="thesis text"):
+    with pytest.warns(
+        UserWarning, match="semantics build its tasks with {'thesis_code': True}, the env given was built"
+    ):
         MADDPG("MlpPolicy", make_vec_env("spread", 2), thesis_code_compat=True)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

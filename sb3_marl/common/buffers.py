@@ -74,6 +74,107 @@ def join_batches(batches: list[MultiAgentSamples]) -> MultiAgentSamples:
     )
 
 
+class NoiseDraws:
+    """When the observation model's noise is drawn (thesis §3.1): once, when a step is stored, the next observation
+    included (the thesis text; this class), or anew at every sample (:class:`FreshNoiseDraws`). The buffer calls it
+    where it stores a step and where it builds each agent's view; the draws are the buffer's arrays."""
+
+    def allocate(self, buffer: MultiAgentReplayBuffer) -> None:
+        """The arrays of the stored draws (float16, one per viewer), where the model has noise of that kind."""
+        model, e, t = buffer.model, buffer.n_episodes, buffer.max_episode_steps
+        buffer.obs_noise = (
+            [np.zeros((e, t + 1, len(idx)), dtype=np.float16) for idx in model.others_obs_idx]
+            if model.obs_noise
+            else None
+        )
+        buffer.observed_actions = (
+            [np.zeros((e, t, len(idx)), dtype=np.float16) for idx in model.others_act_idx] if model.act_noise else None
+        )
+
+    def store(
+        self, buffer: MultiAgentReplayBuffer, rows: np.ndarray, steps: np.ndarray, starts: np.ndarray, action: Any
+    ) -> None:
+        """Draw the noise of the steps just stored: the first observations of new episodes, the next observations,
+        the observed actions (in this order: the generator's draws)."""
+        if buffer.obs_noise is not None:
+            if starts.any():
+                buffer.draw_obs_noise(rows[starts], steps[starts])
+            buffer.draw_obs_noise(rows, steps + 1)
+        if buffer.observed_actions is not None:
+            for i in range(buffer.spec.n_agents):
+                buffer.observed_actions[i][rows, steps] = buffer.model.observed_others_actions(buffer.rng, action, i)
+
+    def store_episode(self, buffer: MultiAgentReplayBuffer, row: int, steps: int, actions: np.ndarray) -> None:
+        """Draw the noise of a whole episode written into ``row`` at once (:meth:`MultiAgentReplayBuffer.
+        write_episode`): its observations, then each viewer's observed actions."""
+        if buffer.obs_noise is not None:
+            buffer.draw_obs_noise(np.full(steps + 1, row), np.arange(steps + 1))
+        if buffer.observed_actions is not None:
+            for i in range(buffer.spec.n_agents):
+                buffer.observed_actions[i][row, :steps] = buffer.model.observed_others_actions(buffer.rng, actions, i)
+
+    def transition_overlays(
+        self, buffer: MultiAgentReplayBuffer, obs: np.ndarray, actions: np.ndarray, rows: np.ndarray, steps: np.ndarray
+    ) -> tuple[list, list, list]:
+        """Per viewer, the noise on the others' entries of the observations and next observations, and the observed
+        actions, of the transitions at (row, step): the stored draws (None where there is no noise)."""
+        return (
+            buffer.stored(buffer.obs_noise, rows, steps),
+            buffer.stored(buffer.obs_noise, rows, steps + 1),
+            buffer.stored(buffer.observed_actions, rows, steps),
+        )
+
+    def episode_overlays(
+        self, buffer: MultiAgentReplayBuffer, all_obs: np.ndarray, actions: np.ndarray, rows: np.ndarray, length: int
+    ) -> tuple[list, list]:
+        """Per viewer, the noise of the observations ``o_1..o_{L+1}`` of whole episodes (one draw each, seen as
+        observation and as next observation) and the observed actions."""
+        n = buffer.spec.n_agents
+        noise = [a[rows, : length + 1].astype(np.float32) for a in buffer.obs_noise] if buffer.obs_noise else [None] * n
+        observed = buffer.observed_actions
+        return noise, [a[rows, :length].astype(np.float32) for a in observed] if observed else [None] * n
+
+    def episode_views(
+        self, buffer: MultiAgentReplayBuffer, all_obs: th.Tensor, noise: list, length: int
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Each agent's view of the episodes' observations and next observations: one view of ``o_1..o_{L+1}``."""
+        views = buffer.views(all_obs, noise, buffer.model.obs_slices, add=True)
+        return views[:, :, :length], views[:, :, 1:]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+    def __eq__(self, other: object) -> bool:  # no state: one draws object is as good as another of its kind
+        return type(self) is type(other)
+
+    def __hash__(self) -> int:
+        return hash(type(self))
+
+
+class FreshNoiseDraws(NoiseDraws):
+    """The thesis code's draws (item ``redraw_noise``): nothing stored; at every sample, new noise on the current
+    observations and new observed actions, the next observations exact."""
+
+    def allocate(self, buffer: MultiAgentReplayBuffer) -> None:
+        buffer.obs_noise, buffer.observed_actions = None, None
+
+    def store(self, buffer, rows, steps, starts, action) -> None:  # noqa: ANN001 (the base's signature)
+        pass
+
+    def store_episode(self, buffer, row, steps, actions) -> None:  # noqa: ANN001
+        pass
+
+    def transition_overlays(self, buffer, obs, actions, rows, steps):  # noqa: ANN001
+        return buffer.drawn_obs_noise(obs), [None] * buffer.spec.n_agents, buffer.drawn_observed_actions(actions)
+
+    def episode_overlays(self, buffer, all_obs, actions, rows, length):  # noqa: ANN001
+        return buffer.drawn_obs_noise(all_obs[:, :length]), buffer.drawn_observed_actions(actions)
+
+    def episode_views(self, buffer, all_obs, noise, length):  # noqa: ANN001
+        obs = buffer.views(all_obs[:, :length], noise, buffer.model.obs_slices, add=True)
+        return obs, all_obs[None, :, 1:].expand(buffer.spec.n_agents, -1, -1, -1)
+
+
 class MultiAgentReplayBuffer(BaseBuffer):
     """FIFO episodic replay of joint transitions.
 
@@ -84,8 +185,8 @@ class MultiAgentReplayBuffer(BaseBuffer):
     :param device: torch device of the samples
     :param n_envs: number of env copies adding at once (may change between ``add`` calls of a resumed run)
     :param seed: seed of the generator of the stored noise and of the sampling
-    :param redraw_noise: the thesis code's semantics: observation noise redrawn at every sample on the current
-        observations only (next observations exact), action noise too; nothing is stored
+    :param noise_draws: when the observation model's noise is drawn: once per stored step (:class:`NoiseDraws`, the
+        default) or at every sample (the thesis code's :class:`FreshNoiseDraws`)
     :param recent_window: how many of the most recent transitions :meth:`sample_recent` can reach
     """
 
@@ -98,7 +199,7 @@ class MultiAgentReplayBuffer(BaseBuffer):
         device: th.device | str = "cpu",
         n_envs: int = 1,
         seed: int | None = None,
-        redraw_noise: bool = False,
+        noise_draws: NoiseDraws = NoiseDraws(),  # noqa: B008 (no state: one instance serves every buffer)
         recent_window: int = 5000,
     ) -> None:
         if n_episodes < 2 * n_envs:
@@ -112,7 +213,7 @@ class MultiAgentReplayBuffer(BaseBuffer):
         self.model = observation_model
         self.device = th.device(device) if not (isinstance(device, str) and device == "auto") else th.device("cpu")
         self.n_envs = n_envs
-        self.redraw_noise = redraw_noise
+        self.noise_draws = noise_draws
         self.rng = np.random.default_rng(seed)
         n, jo, ja = agent_spec.n_agents, agent_spec.joint_obs_dim, agent_spec.joint_action_dim
         e, t = self.n_episodes, self.max_episode_steps
@@ -121,19 +222,9 @@ class MultiAgentReplayBuffer(BaseBuffer):
         self.rewards = np.zeros((e, t, n), dtype=np.float32)
         self.terminated = np.zeros((e, t), dtype=np.float32)
         self.lengths = np.zeros(e, dtype=np.int64)
-        store = observation_model.active and not redraw_noise
-        self.stores_obs_noise = store and observation_model.obs_noise
-        self.stores_act_noise = store and observation_model.act_noise
-        self.obs_noise = (
-            [np.zeros((e, t + 1, len(idx)), dtype=np.float16) for idx in observation_model.others_obs_idx]
-            if self.stores_obs_noise
-            else None
-        )
-        self.observed_actions = (
-            [np.zeros((e, t, len(idx)), dtype=np.float16) for idx in observation_model.others_act_idx]
-            if self.stores_act_noise
-            else None
-        )
+        self.obs_noise: list[np.ndarray] | None = None  # each viewer's stored draws (NoiseDraws.allocate)
+        self.observed_actions: list[np.ndarray] | None = None
+        self.noise_draws.allocate(self)
         # The most recent transitions as (episode row, step) in a ring, for the agent models.
         self.recent_window = int(recent_window)
         self._recent = np.zeros((self.recent_window, 2), dtype=np.int64)
@@ -226,6 +317,9 @@ class MultiAgentReplayBuffer(BaseBuffer):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if "noise_draws" not in state:  # a buffer pickled before the draws were their own object
+            state["noise_draws"] = FreshNoiseDraws() if state.pop("redraw_noise", False) else NoiseDraws()
+            state.pop("stores_obs_noise", None), state.pop("stores_act_noise", None)
         rows = state.pop("_pickled_rows", None)
         self.__dict__.update(state)
         if rows is None:  # a buffer pickled whole (before lean checkpoints)
@@ -246,7 +340,8 @@ class MultiAgentReplayBuffer(BaseBuffer):
         return np.concatenate([np.asarray(obs[name], dtype=np.float32) for name in self.spec.names], axis=-1)
 
     # -- storing ---------------------------------------------------------------------------------------
-    def _draw_obs_noise(self, rows: np.ndarray, steps: np.ndarray) -> None:
+    def draw_obs_noise(self, rows: np.ndarray, steps: np.ndarray) -> None:
+        """Store every viewer's draw of the noise on the others' observations at (row, step)."""
         for i in range(self.spec.n_agents):
             self.obs_noise[i][rows, steps] = self.model.others_obs_noise(self.rng, len(rows), i)
 
@@ -287,17 +382,11 @@ class MultiAgentReplayBuffer(BaseBuffer):
         starts = steps == 0
         if starts.any():
             self.observations[rows[starts], 0] = joint_obs[starts]
-            if self.stores_obs_noise:
-                self._draw_obs_noise(rows[starts], steps[starts])
         self.observations[rows, steps + 1] = joint_next
-        if self.stores_obs_noise:
-            self._draw_obs_noise(rows, steps + 1)
         self.actions[rows, steps] = action
         self.rewards[rows, steps] = agent_rewards
         self.terminated[rows, steps] = terminated
-        if self.stores_act_noise:
-            for i in range(self.spec.n_agents):
-                self.observed_actions[i][rows, steps] = self.model.observed_others_actions(self.rng, action, i)
+        self.noise_draws.store(self, rows, steps, starts, action)
         self.lengths[rows] = steps + 1
         ring = (self._recent_pos + np.arange(n_envs)) % self.recent_window
         self._recent[ring, 0], self._recent[ring, 1] = rows, steps
@@ -317,6 +406,19 @@ class MultiAgentReplayBuffer(BaseBuffer):
             self._env_rows[k] = self._allocate_row()
             self._env_steps[k] = 0
 
+    def write_episode(
+        self, row: int, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: np.ndarray
+    ) -> None:
+        """Write one whole episode into ``row`` (joint observations with the final one ``(T + 1, joint_obs)``,
+        actions, each agent's rewards, terminations), with the noise its draws keep."""
+        steps = len(actions)
+        self.observations[row, : steps + 1] = obs
+        self.actions[row, :steps] = actions
+        self.rewards[row, :steps] = rewards
+        self.terminated[row, :steps] = terminated
+        self.lengths[row] = steps
+        self.noise_draws.store_episode(self, row, steps, actions)
+
     # -- sampling --------------------------------------------------------------------------------------
     def _transition_coords(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         lengths = self.lengths
@@ -332,6 +434,29 @@ class MultiAgentReplayBuffer(BaseBuffer):
     def sample(self, batch_size: int, env: Any = None) -> MultiAgentSamples:
         """Uniform transitions (with replacement), each agent's view (MADDPG)."""
         return self.transitions(*self._transition_coords(batch_size))
+
+    def sample_episode_steps(self, batch_size: int) -> MultiAgentSamples:
+        """The thesis code's transition sampling: a stored episode uniformly, then its step ``randint(T) % length``
+        (steps of short, successful episodes and early steps are drawn more often than uniformly)."""
+        stored = np.flatnonzero(self.lengths > 0)
+        if len(stored) == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        return self._one_step_of_each(stored[self.rng.integers(0, len(stored), size=batch_size)])
+
+    def sample_recent_episode_steps(self, batch_size: int, window: int) -> MultiAgentSamples:
+        """The thesis code's agent-model batch: an episode of the last ``window`` episode rows uniformly, then its
+        step ``randint(T) % length``."""
+        # rows in allocation order, newest first: the running episodes' rows, then the finished ones before them
+        back = (self.pos - 1 - np.arange(min(int(window), self.n_episodes))) % self.n_episodes
+        recent = back[self.lengths[back] > 0]
+        if len(recent) == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        return self._one_step_of_each(recent[self.rng.integers(0, len(recent), size=batch_size)])
+
+    def _one_step_of_each(self, rows: np.ndarray) -> MultiAgentSamples:
+        """The thesis code's step of each drawn episode, ``randint(max_episode_steps) % length``, as transitions."""
+        steps = self.rng.integers(0, self.max_episode_steps, size=len(rows)) % self.lengths[rows]
+        return self.transitions(rows, steps)
 
     def recent_coords(self, batch_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
         """(row, step) of transitions drawn uniformly from the most recent ``window`` stored ones."""
@@ -373,34 +498,30 @@ class MultiAgentReplayBuffer(BaseBuffer):
 
     # Only the joint arrays and each viewer's noise leave the host; every agent's view of them, the masks and the
     # padding are built where the model is (n times less to copy to a GPU than the views themselves).
-    def _obs_overlays(self, obs: np.ndarray, noise_of: Any, redraw: bool) -> list[np.ndarray | None]:
-        """Per viewer i, the noise on the others' entries of ``obs`` ``(..., joint_obs)``: stored (``noise_of(i)``),
-        drawn now (the thesis code's ``redraw``), or None (exact)."""
-        model, lead = self.model, obs.shape[:-1]
-        overlays: list[np.ndarray | None] = []
-        for i in range(self.spec.n_agents):
-            if self.stores_obs_noise:
-                overlays.append(noise_of(i).astype(np.float32))
-            elif redraw and model.obs_noise:
-                noise = model.others_obs_noise(self.rng, int(np.prod(lead)), i).astype(np.float32)
-                overlays.append(noise.reshape(*lead, -1))
-            else:
-                overlays.append(None)
-        return overlays
+    def stored(self, draws: list[np.ndarray] | None, rows: np.ndarray, steps: np.ndarray) -> list[np.ndarray | None]:
+        """Per viewer, its stored draws at (row, step) as float32 (None for each where nothing is stored)."""
+        return [None] * self.spec.n_agents if draws is None else [d[rows, steps].astype(np.float32) for d in draws]
 
-    def _action_overlays(self, actions: np.ndarray, stored_of: Any) -> list[np.ndarray | None]:
-        """Per viewer i, its observation of the others' entries of ``actions``: stored, drawn now, or None."""
+    def drawn_obs_noise(self, obs: np.ndarray) -> list[np.ndarray | None]:
+        """Per viewer, new noise on the others' entries of ``obs`` ``(..., joint_obs)`` (None without obs noise)."""
+        model, lead = self.model, obs.shape[:-1]
+        if not model.obs_noise:
+            return [None] * self.spec.n_agents
+        return [
+            model.others_obs_noise(self.rng, int(np.prod(lead)), i).astype(np.float32).reshape(*lead, -1)
+            for i in range(self.spec.n_agents)
+        ]
+
+    def drawn_observed_actions(self, actions: np.ndarray) -> list[np.ndarray | None]:
+        """Per viewer, a new observation of the others' entries of ``actions`` (None without action noise)."""
         model, lead = self.model, actions.shape[:-1]
-        overlays: list[np.ndarray | None] = []
-        for i in range(self.spec.n_agents):
-            if self.stores_act_noise:
-                overlays.append(stored_of(i).astype(np.float32))
-            elif self.redraw_noise and model.act_noise:
-                flat = actions.reshape(-1, actions.shape[-1])
-                overlays.append(model.observed_others_actions(self.rng, flat, i).astype(np.float32).reshape(*lead, -1))
-            else:
-                overlays.append(None)
-        return overlays
+        if not model.act_noise:
+            return [None] * self.spec.n_agents
+        flat = actions.reshape(-1, actions.shape[-1])
+        return [
+            model.observed_others_actions(self.rng, flat, i).astype(np.float32).reshape(*lead, -1)
+            for i in range(self.spec.n_agents)
+        ]
 
     def _to_device(self, arrays: list[np.ndarray | None]) -> list[th.Tensor | None]:
         """Host arrays with the same first axis to the model's device in one copy (packed side by side, split
@@ -425,7 +546,7 @@ class MultiAgentReplayBuffer(BaseBuffer):
         return out
 
     @staticmethod
-    def _views(joint: th.Tensor, overlays: list[th.Tensor | None], own: list[slice], add: bool) -> th.Tensor:
+    def views(joint: th.Tensor, overlays: list[th.Tensor | None], own: list[slice], add: bool) -> th.Tensor:
         """``(n, *joint.shape)``: agent i's view of ``joint``, its own entries (``own[i]``) as they are and the
         others' with ``overlays[i]`` added (observation noise) or in their place (observed actions)."""
         views = []
@@ -449,18 +570,16 @@ class MultiAgentReplayBuffer(BaseBuffer):
             self.observations[rows, steps + 1],
             self.actions[rows, steps],
         )
-        obs_noise = self._obs_overlays(obs, lambda i: self.obs_noise[i][rows, steps], True)
-        next_noise = self._obs_overlays(next_obs, lambda i: self.obs_noise[i][rows, steps + 1], False)
-        observed = self._action_overlays(actions, lambda i: self.observed_actions[i][rows, steps])
+        obs_noise, next_noise, observed = self.noise_draws.transition_overlays(self, obs, actions, rows, steps)
         rewards, terminated = self.rewards[rows, steps], self.terminated[rows, steps][:, None]
         parts = self._to_device([obs, next_obs, actions, rewards, terminated, *obs_noise, *next_noise, *observed])
         obs_t, next_t, actions_t, rewards_t, terminated_t = parts[:5]
         obs_noise_t, next_noise_t, observed_t = parts[5 : 5 + n], parts[5 + n : 5 + 2 * n], parts[5 + 2 * n :]
         obs_slices, act_slices = self.model.obs_slices, self.model.act_slices
         return MultiAgentSamples(
-            obs=self._views(obs_t, obs_noise_t, obs_slices, add=True),
-            actions=self._views(actions_t, observed_t, act_slices, add=False),
-            next_obs=self._views(next_t, next_noise_t, obs_slices, add=True),
+            obs=self.views(obs_t, obs_noise_t, obs_slices, add=True),
+            actions=self.views(actions_t, observed_t, act_slices, add=False),
+            next_obs=self.views(next_t, next_noise_t, obs_slices, add=True),
             rewards=rewards_t,
             terminated=terminated_t,
         )
@@ -472,23 +591,13 @@ class MultiAgentReplayBuffer(BaseBuffer):
         length = int(self.lengths[rows].max()) if length is None else int(length)
         mask = (np.arange(length)[None, :] < self.lengths[rows][:, None]).astype(np.float32)
         all_obs, actions = self.observations[rows, : length + 1], self.actions[rows, :length]
-        if self.redraw_noise:  # noise on the observations only, drawn now; the next observations exact
-            obs_noise = self._obs_overlays(all_obs[:, :length], None, True)
-        else:  # the stored noise of o_1..o_{L+1}: the same draws as observation and as next observation
-            obs_noise = self._obs_overlays(all_obs, lambda i: self.obs_noise[i][rows, : length + 1], False)
-        observed = self._action_overlays(actions, lambda i: self.observed_actions[i][rows, :length])
+        obs_noise, observed = self.noise_draws.episode_overlays(self, all_obs, actions, rows, length)
         rewards, terminated = self.rewards[rows, :length], self.terminated[rows, :length]
         parts = self._to_device([all_obs, actions, rewards, terminated, mask, *obs_noise, *observed])
         all_obs_t, actions_t, rewards_t, terminated_t, mask_t = parts[:5]
         obs_noise_t, observed_t = parts[5 : 5 + n], parts[5 + n :]
-        obs_slices = self.model.obs_slices
-        if self.redraw_noise:
-            obs_t = self._views(all_obs_t[:, :length], obs_noise_t, obs_slices, add=True)
-            next_t = all_obs_t[None, :, 1:].expand(n, -1, -1, -1)
-        else:
-            views = self._views(all_obs_t, obs_noise_t, obs_slices, add=True)
-            obs_t, next_t = views[:, :, :length], views[:, :, 1:]
-        actions_t = self._views(actions_t, observed_t, self.model.act_slices, add=False)
+        obs_t, next_t = self.noise_draws.episode_views(self, all_obs_t, obs_noise_t, length)
+        actions_t = self.views(actions_t, observed_t, self.model.act_slices, add=False)
         # Rows hold the previous occupant's data beyond their length: zero the padding.
         pad = mask_t[None, :, :, None] == 0
         return MultiAgentSamples(

@@ -28,6 +28,32 @@ def _softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=-1, keepdims=True)
 
 
+class ActionSimplices:
+    """The simplices an agent's action is resampled on by the action noise: each of its sub-spaces on its own (the
+    thesis text, ``GumbelSoftmax(log a, tau)`` per sub-space), or :class:`WholeActionSimplex`."""
+
+    def of(self, spec: AgentSpec, j: int) -> list[int]:
+        """The sizes of agent j's simplices, in its action's order."""
+        return list(spec.action_splits[j])
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+    def __eq__(self, other: object) -> bool:
+        return type(self) is type(other)
+
+    def __hash__(self) -> int:
+        return hash(type(self))
+
+
+class WholeActionSimplex(ActionSimplices):
+    """The thesis code's action noise: an agent's whole action vector (movement and communication concatenated)
+    resampled as one simplex (item ``whole_action_noise``)."""
+
+    def of(self, spec: AgentSpec, j: int) -> list[int]:
+        return [spec.action_dims[j]]
+
+
 class OtherAgentsObservationModel:
     """Draws each agent's noisy view of the other agents' observations and actions.
 
@@ -37,8 +63,8 @@ class OtherAgentsObservationModel:
     :param spec: the agents
     :param other_obs_sigma: std of the Gaussian on the other agents' observations
     :param other_act_tau: Gumbel-Softmax temperature for the other agents' actions (``None``: exact)
-    :param per_subspace: resample each action sub-space as its own simplex (our default); ``False`` treats the
-        whole action vector of an agent as one simplex (the thesis code)
+    :param simplices: the simplices an action is resampled on: each sub-space (the default) or the thesis code's
+        :class:`WholeActionSimplex`
     """
 
     def __init__(
@@ -46,13 +72,13 @@ class OtherAgentsObservationModel:
         spec: AgentSpec,
         other_obs_sigma: float = 0.0,
         other_act_tau: float | None = None,
-        per_subspace: bool = True,
+        simplices: ActionSimplices = ActionSimplices(),  # noqa: B008 (no state: one instance serves every model)
     ) -> None:
         validate_noise(other_obs_sigma, other_act_tau)
         self.spec = spec
         self.sigma = float(other_obs_sigma)
         self.tau = None if other_act_tau is None else float(other_act_tau)
-        self.per_subspace = per_subspace
+        self.simplices = simplices
         n = spec.n_agents
         self.obs_slices = spec.obs_slices()
         self.act_slices = spec.action_slices()
@@ -72,10 +98,8 @@ class OtherAgentsObservationModel:
                     continue
                 if spec.action_kinds[j] == BOX:
                     split.append(-spec.action_dims[j])  # negative: a Box part, not resampled
-                elif per_subspace:
-                    split.extend(spec.action_splits[j])
                 else:
-                    split.append(spec.action_dims[j])
+                    split.extend(self.simplices.of(spec, j))
             self.others_act_split.append(split)
 
     @property

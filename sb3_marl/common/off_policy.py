@@ -30,7 +30,6 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_marl.envs.adapter import MultiAgentEnv, env_actions, get_agent_spec, get_max_episode_steps
 from sb3_marl.envs.agents import AgentSpec
-from sb3_marl.envs.registry import THESIS_TASKS
 from sb3_marl.envs.vec_env import make_vec_env
 
 SelfMultiAgentOffPolicy = TypeVar("SelfMultiAgentOffPolicy", bound="MultiAgentOffPolicyAlgorithm")
@@ -171,7 +170,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
                 )
             policy = self.policy_aliases[policy]
         if env is not None:
-            env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed, thesis_code=self._thesis_code_tasks())
+            env = self._wrap_env(env, verbose, n_envs=n_envs, seed=seed, task_kwargs=self._task_kwargs(env))
             self.agent_spec: AgentSpec = get_agent_spec(env)
             #: the time axis of the episodic replay storage: the longest episode, given or the env's own
             self.max_episode_steps = resolve_max_episode_steps(max_episode_steps, get_max_episode_steps(env))
@@ -208,28 +207,30 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         monitor_wrapper: bool = True,
         n_envs: int | None = None,
         seed: int | None = None,
-        thesis_code: bool = False,
+        task_kwargs: dict[str, Any] | None = None,
     ) -> VecEnv:
         """A task name, a ParallelEnv, a :class:`MultiAgentEnv` or a VecEnv of them -> our VecEnv.
 
         A task name gets the VecEnv the zoo builds: ``n_envs`` copies (default :attr:`default_n_envs`, the zoo's),
         the batched simulator where it implements the task (``make_vec_env(backend="auto")``), seeded with
-        ``seed``; with ``thesis_code`` a thesis task is built as the thesis code's version of it. A ParallelEnv
-        instance cannot be copied: it is one env copy on the mpe2 path (the batched simulator builds the thesis
-        tasks from their names). An env given as an object is used as it is; ``thesis_code`` on one whose thesis
-        task follows the text warns.
+        ``seed``, built with ``task_kwargs`` (what the model's semantics build its tasks with, e.g. the thesis
+        code's version of a thesis task). A ParallelEnv instance cannot be copied: it is one env copy on the mpe2
+        path (the batched simulator builds the thesis tasks from their names). An env given as an object is used
+        as it is; one built otherwise than ``task_kwargs`` say warns.
         """
+        task_kwargs = task_kwargs or {}
         if n_envs is not None and (isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1):
             raise ValueError(f"n_envs must be a positive integer or None (the default copies), got {n_envs!r}")
         if isinstance(env, str):
-            task_kwargs = {"thesis_code": True} if thesis_code and env in THESIS_TASKS else {}
             return make_vec_env(env, n_envs=int(n_envs or cls.default_n_envs), seed=seed, **task_kwargs)
         vec_env = cls._wrap_env_object(env, n_envs, seed)
-        if thesis_code and _env_attr(vec_env, "thesis_code") is False:
+        built = {key: _env_attr(vec_env, key) for key in task_kwargs}
+        differing = {key: value for key, value in task_kwargs.items() if built[key] not in (None, value)}
+        if differing:
             warnings.warn(
-                f"{cls.__name__} with the thesis code's tasks (thesis_code_compat) on a thesis task built as the "
-                "thesis text has it: pass the task name (the thesis code's version of the task is then built), or "
-                "build the env with thesis_code=True (docs/deviations.md, Tasks)",
+                f"{cls.__name__}'s semantics build its tasks with {differing}, the env given was built with "
+                f"{ {key: built[key] for key in differing} }: pass the task name (its version is then built), or "
+                "build the env so (for the thesis code's tasks, thesis_code=True; docs/deviations.md, Tasks)",
                 stacklevel=3,
             )
         return vec_env
@@ -271,20 +272,19 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         callback.init_callback(self)
         return callback
 
-    def _thesis_code_tasks(self) -> bool:
-        """Whether a task name given as env becomes the thesis code's version of a thesis task (MADDPG: its
-        semantics say)."""
-        return False
+    def _task_kwargs(self, env: Any) -> dict[str, Any]:
+        """What a task given as ``env`` is built with (MADDPG: what its semantics say; none here)."""
+        return {}
 
     @classmethod
-    def thesis_code_tasks_of(cls, data: dict[str, Any]) -> bool:
-        """:meth:`_thesis_code_tasks` of a model saved with the parameters ``data``."""
-        return False
+    def task_kwargs_of(cls, data: dict[str, Any], env: Any) -> dict[str, Any]:
+        """:meth:`_task_kwargs` of a model saved with the parameters ``data``."""
+        return {}
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         # a task name: as many copies as the model collects with now
         n_envs = self.n_envs if isinstance(env, str) else None
-        env = self._wrap_env(env, self.verbose, n_envs=n_envs, thesis_code=self._thesis_code_tasks())
+        env = self._wrap_env(env, self.verbose, n_envs=n_envs, task_kwargs=self._task_kwargs(env))
         spec = get_agent_spec(env)
         if spec != self.agent_spec:
             raise ValueError(
@@ -306,7 +306,7 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
         check_saved_algorithm(cls, data.get("policy_class"), path)
         if isinstance(env, str):
             n_envs = int(data.get("n_envs") or cls.default_n_envs)
-            env = cls._wrap_env(env, n_envs=n_envs, thesis_code=cls.thesis_code_tasks_of(data))
+            env = cls._wrap_env(env, n_envs=n_envs, task_kwargs=cls.task_kwargs_of(data, env))
         model = super().load(path, env=env, **kwargs)
         model._set_optimizer_learning_rates()  # a loaded optimizer state brings the saved rate
         return model

@@ -220,12 +220,12 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         ``thesis_code_compat`` raises a ValueError that lists the accepted names)."""
         return cls.semantics_class.of(thesis_code_compat)
 
-    def _thesis_code_tasks(self) -> bool:
-        return self.semantics.thesis_code_tasks
+    def _task_kwargs(self, env: Any) -> dict[str, Any]:
+        return self.semantics.task_kwargs(env)
 
     @classmethod
-    def thesis_code_tasks_of(cls, data: dict[str, Any]) -> bool:
-        return cls.make_semantics(data.get("thesis_code_compat", False)).thesis_code_tasks
+    def task_kwargs_of(cls, data: dict[str, Any], env: Any) -> dict[str, Any]:
+        return cls.make_semantics(data.get("thesis_code_compat", False)).task_kwargs(env)
 
     # -- the update: Algorithm 2, all agents at once (their tensors carry the agents on the first axis) -------
     def train(self, gradient_steps: int, batch_size: int) -> None:
@@ -242,8 +242,8 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
                 self._train_agent_models()
             batch = self._sample_batch(batch_size)
             results: dict[str, th.Tensor] = {}
-            for update_step in self.semantics.update_order(self._critic_step, self._actor_step):
-                results.update(update_step(batch))
+            for step in self.semantics.update_order():  # critic, actor (Algorithm 2/3); the thesis code: actor first
+                results.update(self._critic_step(batch) if step == "critic" else self._actor_step(batch))
             polyak_update(policy.critics.parameters(), policy.critics_target.parameters(), self.tau)
             polyak_update(policy.actors.parameters(), policy.actors_target.parameters(), self.tau)
             per_round.append(th.stack([results[key].detach() for key in ("critic_loss", "actor_loss", "q_mean")]))
@@ -339,17 +339,10 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         return {"actor_loss": losses}
 
     def _batch_mean(self, x: th.Tensor, batch: MultiAgentSamples, term: str | None = None) -> th.Tensor:
-        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch -> ``(n,)``. Padded steps of episode batches
-        are excluded, except where the semantics count them in the loss ``term`` (``"critic"``, ``"actor_q"``,
-        ``"actor_reg"``): the thesis code's losses average over all steps, with the padded values (``"include"``)
-        or with them zeroed (``"zero"``)."""
-        n = x.shape[0]
-        padding = "exclude" if term is None else self.semantics.loss_padding[term]
-        if batch.mask is None or padding == "include":
-            return x.reshape(n, -1).mean(1)
-        if padding == "zero":
-            return (x * batch.mask).reshape(n, -1).mean(1)
-        return (x * batch.mask).reshape(n, -1).sum(1) / (batch.mask.sum() * x.shape[-1]).clamp_min(1.0)
+        """Per agent, the mean of ``x`` ``(n, ..., k)`` over the batch -> ``(n,)``: over the valid steps of episode
+        batches, except where the semantics count the padding in the loss ``term`` (``"critic"``, ``"actor_q"``,
+        ``"actor_reg"``; ``ThesisSemantics.loss_mean``)."""
+        return self.semantics.loss_mean(x, batch.mask, term)
 
     def _clip(self, modules: th.nn.Module) -> None:
         """Clip each agent's gradient norm separately (each agent is its own learner)."""
@@ -382,7 +375,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             device=self.device,
             n_envs=self.n_envs,
             seed=self.seed,
-            redraw_noise=self.semantics.redraw_noise,
+            noise_draws=self.semantics.noise_draws,
             recent_window=self.model_window,
         )
 
@@ -402,7 +395,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             self.agent_spec,
             self.other_obs_sigma,
             self.other_act_tau,
-            per_subspace=self.semantics.action_noise_per_subspace,
+            simplices=self.semantics.action_simplices,
         )
         if self.replay_buffer is None:
             self.replay_buffer = self._make_replay_buffer()

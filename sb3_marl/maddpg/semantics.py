@@ -19,11 +19,11 @@ numbers. Rec-MADDPG adds its items in :mod:`sb3_marl.rec_maddpg.semantics`.
   (the text: the exploration temperature).
 - ``model_loss_mean``: :meth:`~ThesisSemantics.model_loss_scale`, the agent-model loss averaged over an action's
   sub-spaces (the text: summed).
-- ``whole_action_noise``: :attr:`~ThesisSemantics.action_noise_per_subspace`, the observation model resamples
+- ``whole_action_noise``: :attr:`~ThesisSemantics.action_simplices`, the observation model resamples
   another agent's whole action vector as one simplex (the text: each sub-space).
-- ``redraw_noise``: :attr:`~ThesisSemantics.redraw_noise`, new draws of the noise at every sample on the current
+- ``redraw_noise``: :attr:`~ThesisSemantics.noise_draws`, new draws of the noise at every sample on the current
   observations, the next observations exact (the text: one draw per stored transition, next observations included).
-- ``tasks``: :attr:`~ThesisSemantics.thesis_code_tasks`, a thesis task given by name is built as the code's env fork
+- ``tasks``: :meth:`~ThesisSemantics.task_kwargs`, a thesis task given by name is built as the code's env fork
   has it.
 """
 
@@ -32,14 +32,20 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import Any, ClassVar
 
-import numpy as np
+import torch as th
 
-from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples, join_batches
+from sb3_marl.common.batch_means import mean_over_all, mean_over_valid, mean_zeroed_padding
+from sb3_marl.common.buffers import (
+    FreshNoiseDraws,
+    MultiAgentReplayBuffer,
+    MultiAgentSamples,
+    NoiseDraws,
+    join_batches,
+)
+from sb3_marl.common.observation_model import ActionSimplices, WholeActionSimplex
 from sb3_marl.common.thesis_code_items import canonical, select_items
 from sb3_marl.envs.agents import BOX, AgentSpec
-
-#: one update step of all agents on a batch (the critic step or the actor step), returning its statistics
-UpdateStep = Callable[[MultiAgentSamples], dict[str, Any]]
+from sb3_marl.envs.registry import THESIS_TASKS
 
 
 class ThesisSemantics:
@@ -51,10 +57,14 @@ class ThesisSemantics:
 
     #: whether the items are Rec-MADDPG's (its own two and the loss padding) or MADDPG's
     recurrent: ClassVar[bool] = False
-    #: the thesis code's loss padding (item ``loss_padding``): its MSE over all steps of the padded batch, its
-    #: masked Q averaged over all steps, its logit regularizer unmasked
-    CODE_LOSS_PADDING: ClassVar[dict[str, str]] = {"critic": "include", "actor_q": "zero", "actor_reg": "include"}
-    TEXT_LOSS_PADDING: ClassVar[dict[str, str]] = {"critic": "exclude", "actor_q": "exclude", "actor_reg": "exclude"}
+    #: the thesis code's mean of each loss term over a padded episode batch (item ``loss_padding``): its MSE over all
+    #: steps, padded ones included; its actor Q zeroed on padding and averaged over all steps; its logit regularizer
+    #: over every step, unmasked
+    CODE_LOSS_MEANS: ClassVar[dict[str, Callable[[th.Tensor, th.Tensor], th.Tensor]]] = {
+        "critic": lambda x, mask: mean_over_all(x),
+        "actor_q": mean_zeroed_padding,
+        "actor_reg": lambda x, mask: mean_over_all(x),
+    }
 
     def __init__(self, items: Iterable[str] = ()) -> None:
         self.items = frozenset(items)
@@ -70,44 +80,47 @@ class ThesisSemantics:
         return canonical(self.items, self.recurrent)
 
     @property
-    def action_noise_per_subspace(self) -> bool:
-        """``whole_action_noise``: the observation model draws each action sub-space of another agent separately."""
-        return "whole_action_noise" not in self.items
+    def action_simplices(self) -> ActionSimplices:
+        """``whole_action_noise``: the simplices the observation model resamples another agent's action on: each
+        sub-space (the text) or the whole action vector as one (the code)."""
+        return WholeActionSimplex() if "whole_action_noise" in self.items else ActionSimplices()
 
     @property
-    def redraw_noise(self) -> bool:
-        """``redraw_noise``: the observation model's draws are stored with each transition (False) or drawn anew at
-        every sample (True)."""
-        return "redraw_noise" in self.items
+    def noise_draws(self) -> NoiseDraws:
+        """``redraw_noise``: when the replay buffer draws the observation model's noise: once per stored step, next
+        observations included (the text), or anew at every sample, next observations exact (the code)."""
+        return FreshNoiseDraws() if "redraw_noise" in self.items else NoiseDraws()
 
-    @property
-    def loss_padding(self) -> dict[str, str]:
-        """``loss_padding`` (Rec-MADDPG): how each loss term treats padded steps of episode batches
-        (``MADDPG._batch_mean``): excluded (the text) or counted as the code counts them."""
-        return self.CODE_LOSS_PADDING if "loss_padding" in self.items else self.TEXT_LOSS_PADDING
+    def loss_mean(self, x: th.Tensor, mask: th.Tensor | None, term: str | None = None) -> th.Tensor:
+        """``loss_padding`` (Rec-MADDPG): per agent, the mean of ``x`` ``(n, B, ..., k)`` over the batch ``(n,)``.
+        Transitions: over all of them. Episode batches (``mask``): over the valid steps only (the text), or, for the
+        loss ``term`` (``"critic"``, ``"actor_q"``, ``"actor_reg"``), as the code averages it over its padded batch
+        (:data:`CODE_LOSS_MEANS`)."""
+        if mask is None:
+            return mean_over_all(x)
+        if term is not None and "loss_padding" in self.items:
+            return self.CODE_LOSS_MEANS[term](x, mask)
+        return mean_over_valid(x, mask)
 
-    @property
-    def thesis_code_tasks(self) -> bool:
-        """``tasks``: a thesis task given by name is built as the text has it (False) or as the code's fork has it."""
-        return "tasks" in self.items
+    def task_kwargs(self, env: Any) -> dict[str, Any]:
+        """``tasks``: what a thesis task (given by name, or any env: the model checks an object against it) is built
+        with: as the text has it (nothing), or as the code's fork has it (``thesis_code=True``)."""
+        if "tasks" in self.items and (not isinstance(env, str) or env in THESIS_TASKS):
+            return {"thesis_code": True}
+        return {}
 
-    def update_order(self, critic_step: UpdateStep, actor_step: UpdateStep) -> tuple[UpdateStep, UpdateStep]:
-        """``actor_first``: the order of an update round's two steps on its batch. The text: the critic, then the
-        actor (Algorithm 2/3); the code: the actor first."""
-        if "actor_first" in self.items:
-            return actor_step, critic_step
-        return critic_step, actor_step
+    def update_order(self) -> tuple[str, str]:
+        """``actor_first``: the order of an update round's two steps on its batch, by name: the critic, then the
+        actor (Algorithm 2/3), or the actor first (the code)."""
+        return ("actor", "critic") if "actor_first" in self.items else ("critic", "actor")
 
     def sample_transitions(self, buffer: MultiAgentReplayBuffer, batch_size: int) -> MultiAgentSamples:
         """``episode_sampling``: the batch of an update (eq 2.25: ``o, a, r, o' ~ U(R_i)``). The text: transitions
         uniformly. The code: a stored episode uniformly, then one of its steps, so that steps of short (successful)
         episodes and early steps are drawn more often."""
-        if "episode_sampling" not in self.items:
-            return buffer.sample(batch_size)
-        stored = np.flatnonzero(buffer.lengths > 0)
-        if len(stored) == 0:
-            raise RuntimeError("cannot sample from an empty replay buffer")
-        return _one_step_of_each(buffer, stored[buffer.rng.integers(0, len(stored), size=batch_size)])
+        if "episode_sampling" in self.items:
+            return buffer.sample_episode_steps(batch_size)
+        return buffer.sample(batch_size)
 
     def model_pairs(self, n_agents: int) -> list[tuple[int, int]]:
         """``first_model_only``: the agent models (i, j) that learn. The text: every agent's model of every other
@@ -123,14 +136,9 @@ class ThesisSemantics:
     def sample_model_batch(self, buffer: MultiAgentReplayBuffer, batch_size: int, window: int) -> MultiAgentSamples:
         """``model_window_episodes``: an agent-model batch (Algorithm 4). The text: uniform over the last ``window``
         stored transitions. The code: an episode of the last ``window`` episodes uniformly, then one of its steps."""
-        if "model_window_episodes" not in self.items:
-            return buffer.sample_recent(batch_size, window)
-        # rows in allocation order, newest first: the running episodes' rows, then the finished ones before them
-        back = (buffer.pos - 1 - np.arange(min(int(window), buffer.n_episodes))) % buffer.n_episodes
-        recent = back[buffer.lengths[back] > 0]
-        if len(recent) == 0:
-            raise RuntimeError("cannot sample from an empty replay buffer")
-        return _one_step_of_each(buffer, recent[buffer.rng.integers(0, len(recent), size=batch_size)])
+        if "model_window_episodes" in self.items:
+            return buffer.sample_recent_episode_steps(batch_size, window)
+        return buffer.sample_recent(batch_size, window)
 
     def sample_model_batches(
         self, buffer: MultiAgentReplayBuffer, n_batches: int, batch_size: int, window: int
@@ -166,10 +174,4 @@ class ThesisSemantics:
         return f"{type(self).__name__}(thesis_code_compat={self.selection!r})"
 
 
-def _one_step_of_each(buffer: MultiAgentReplayBuffer, rows: np.ndarray) -> MultiAgentSamples:
-    """The thesis code's step of each drawn episode, ``randint(max_episode_steps) % length``, as transitions."""
-    steps = buffer.rng.integers(0, buffer.max_episode_steps, size=len(rows)) % buffer.lengths[rows]
-    return buffer.transitions(rows, steps)
-
-
-__all__ = ["ThesisSemantics", "UpdateStep"]
+__all__ = ["ThesisSemantics"]

@@ -211,6 +211,45 @@ class StackedRecurrent:
             return self.step(next_x, h[..., 1:, :], c[..., 1:, :])
 
 
+class RecurrentCritics(nn.ModuleList):
+    """Every agent's recurrent critic (:class:`RecurrentCritic`), with the passes the losses of Rec-MADDPG run along
+    stored episodes; the semantics objects choose between them (``RecThesisSemantics``). Inputs are each critic's
+    ``(n, B, L, in)``, outputs ``(n, B, L, 1)``."""
+
+    def from_initial_state(self, inputs: th.Tensor) -> th.Tensor:
+        """``Q_i`` along the episodes from each critic's learned initial state (one ``nn.LSTM`` pass each, with
+        gradient): eq 3.4, and the thesis code's target (eq 3.3 rerun from h0 over the next steps)."""
+        return th.stack([critic.sequence(x)[0] for critic, x in zip(self, inputs)])
+
+    def branched_after(self, stored_inputs: th.Tensor, step_inputs: th.Tensor) -> th.Tensor:
+        """For every step t, one step with ``step_inputs[..., t, :]`` from the state ``h_t`` after the stored steps
+        ``1..t``, for all (b, t) and all critics at once: the thesis text's target (eq 3.3, ``Q'(o_{t+1}, a', h_t)``).
+        The states carry no gradient."""
+        stacked = StackedRecurrent(self)
+        h, c = stacked.states(stored_inputs)
+        return stacked.step(step_inputs, h[:, :, 1:], c[:, :, 1:])
+
+    def branched_before(self, stored_inputs: th.Tensor, step_inputs: th.Tensor) -> th.Tensor:
+        """For every step t, one step with ``step_inputs[..., t, :]`` from the state ``h_{t-1}`` before it along the
+        stored episode: the thesis text's actor loss (eq 3.6), differentiable in ``step_inputs``."""
+        stacked = StackedRecurrent(self)
+        h, c = stacked.states(stored_inputs)
+        return stacked.step(step_inputs, h[:, :, :-1], c[:, :, :-1])
+
+    def rerun_detached(self, inputs: th.Tensor) -> th.Tensor:
+        """Each critic rerun step by step along ``inputs`` from its initial state, its states detached between steps:
+        the thesis code's actor loss (eq 3.6 with ``a_i := mu_i(o_s)`` at every step)."""
+        q_all = []
+        for critic, x in zip(self, inputs):
+            h, c = critic.initial_state((x.shape[0],))
+            steps = []
+            for t in range(x.shape[1]):
+                q_t, h, c = critic.step(x[:, t], h.detach(), c.detach())
+                steps.append(q_t)
+            q_all.append(th.stack(steps, dim=1))
+        return th.stack(q_all)
+
+
 class RecurrentActors(nn.ModuleList):
     """Every agent's recurrent actor ``mu_i(o_{i,1..t})`` (:class:`RecurrentNet` from its own observations to its
     action logits), with the stacked actors' conventions: inputs ``(n, ..., obs_max)`` (agent i reads its first
@@ -283,12 +322,14 @@ class MlpLstmPolicy(MADDPGPolicy):
         # critic_inputs_all pads the agents' inputs to the largest: each critic reads that width (zeros beyond
         # its own input in "local" mode, where the padding columns get no gradient).
         width = max(self.critic_input_dim(i) for i in range(self.agent_spec.n_agents))
-        return nn.ModuleList([RecurrentCritic(width, self.lstm_hidden_size) for _ in range(self.agent_spec.n_agents)])
+        return RecurrentCritics(
+            [RecurrentCritic(width, self.lstm_hidden_size) for _ in range(self.agent_spec.n_agents)]
+        )
 
     def critic_values(self, critic_inputs: th.Tensor) -> th.Tensor:
         """Every agent's ``Q_i`` along whole episodes ``(n, B, L, in)`` from its learned initial state (eq 3.4: each
         critic one ``nn.LSTM`` pass, with gradient) -> ``(n, B, L, 1)``."""
-        return th.stack([critic.sequence(x)[0] for critic, x in zip(self.critics, critic_inputs)])
+        return self.critics.from_initial_state(critic_inputs)
 
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()

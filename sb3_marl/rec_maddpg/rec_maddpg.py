@@ -53,12 +53,8 @@ class RecMADDPG(MADDPG):
         use_agent_models: bool = True,
         **kwargs: Any,
     ) -> None:
-        recurrent_actor = (kwargs.get("policy_kwargs") or {}).get("recurrent_actor", False)
-        if recurrent_actor and not self.make_semantics(kwargs.get("thesis_code_compat", False)).recurrent_actors:
-            raise ValueError(
-                "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors "
-                "(a list of its items can)"
-            )
+        # the semantics refuse what they cannot run with (the whole thesis code has no recurrent actors)
+        self.make_semantics(kwargs.get("thesis_code_compat", False)).check_policy_kwargs(kwargs.get("policy_kwargs"))
         #: the recurrent actors' state while collecting, ``(h, c)`` each ``(n_agents, n_envs, H)`` (saved with the
         #: model, so that a resumed run continues its episodes); None: the learned initial state
         self._actor_state: tuple[np.ndarray, np.ndarray] | None = None

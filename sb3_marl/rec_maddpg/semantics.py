@@ -12,15 +12,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch as th
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples
 from sb3_marl.common.thesis_code_items import algorithm_items
 from sb3_marl.maddpg.semantics import ThesisSemantics
-from sb3_marl.rec_maddpg.policies import RecurrentNet, StackedRecurrent
+from sb3_marl.rec_maddpg.policies import RecurrentCritics
 
 
 class RecThesisSemantics(ThesisSemantics):
@@ -28,11 +27,14 @@ class RecThesisSemantics(ThesisSemantics):
 
     recurrent: ClassVar[bool] = True
 
-    @property
-    def recurrent_actors(self) -> bool:
+    def check_policy_kwargs(self, policy_kwargs: dict[str, Any] | None) -> None:
         """Recurrent actors (the thesis's future work, §5) run with any selection but the whole thesis code
-        (``thesis_code_compat=True``), which has none."""
-        return self.items != frozenset(algorithm_items(recurrent=True))
+        (``thesis_code_compat=True``), which has none: a ValueError says so."""
+        if (policy_kwargs or {}).get("recurrent_actor") and self.items == frozenset(algorithm_items(recurrent=True)):
+            raise ValueError(
+                "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors "
+                "(a list of its items can)"
+            )
 
     def sample_episodes(self, buffer: MultiAgentReplayBuffer, batch_size: int) -> MultiAgentSamples:
         """``loss_padding``: the batch of an update (eq 3.2), whole episodes uniformly with a mask, zero-padded to
@@ -40,50 +42,34 @@ class RecThesisSemantics(ThesisSemantics):
         return buffer.sample_episodes(batch_size, pad_to_max="loss_padding" in self.items)
 
     def target_q_next(
-        self, critics_target: Sequence[RecurrentNet], stored_inputs: th.Tensor, next_inputs: th.Tensor
+        self, critics_target: RecurrentCritics, stored_inputs: th.Tensor, next_inputs: th.Tensor
     ) -> th.Tensor:
-        """``target_from_h0``: ``Q'_i(o_{t+1}, a', h_t)`` of eq 3.3 for every step t.
-
-        The text: the target critic's state ``h_t`` carried along the stored episode (``o_1..o_t`` with the stored
-        actions), then one step with ``(o_{t+1}, a')`` branched off it, for all (b, t) and all agents at once. The
-        code: each target critic rerun from its learned initial state over the next steps.
+        """``target_from_h0``: ``Q'_i(o_{t+1}, a', h_t)`` of eq 3.3 for every step t: the target critic's state
+        ``h_t`` carried along the stored episode, then one step with ``(o_{t+1}, a')`` branched off it (the text,
+        :meth:`~RecurrentCritics.branched_after`), or each target critic rerun from its learned initial state over the
+        next steps (the code, :meth:`~RecurrentCritics.from_initial_state`).
 
         :param stored_inputs: each critic's input of the stored steps ``(n, B, L, in)``
         :param next_inputs: its input of the next steps with the target actions ``(n, B, L, in)``
         :return: ``(n, B, L, 1)``
         """
         if "target_from_h0" in self.items:
-            return th.stack([critic.sequence(x)[0] for critic, x in zip(critics_target, next_inputs)])
-        critics = StackedRecurrent(critics_target)
-        h, c = critics.states(stored_inputs)
-        return critics.step(next_inputs, h[:, :, 1:], c[:, :, 1:])
+            return critics_target.from_initial_state(next_inputs)
+        return critics_target.branched_after(stored_inputs, next_inputs)
 
-    def q_own_action(
-        self, critics: Sequence[RecurrentNet], stored_inputs: th.Tensor, branch_inputs: th.Tensor
-    ) -> th.Tensor:
-        """``actor_rerun_detached``: ``Q_i(o_t, a_-i, mu_i(o_t), h_{t-1})`` of eq 3.6 for every step t.
-
-        The text: one step with agent i's action replaced, branched from the critic's state ``h_{t-1}`` along the
-        stored episode, for all (b, t) at once. The code: each critic rerun along the episode with
-        ``a_i := mu_i(o_s)`` at every step, its states detached between steps.
+    def q_own_action(self, critics: RecurrentCritics, stored_inputs: th.Tensor, branch_inputs: th.Tensor) -> th.Tensor:
+        """``actor_rerun_detached``: ``Q_i(o_t, a_-i, mu_i(o_t), h_{t-1})`` of eq 3.6 for every step t: one step with
+        agent i's action replaced, branched from the critic's state ``h_{t-1}`` along the stored episode (the text,
+        :meth:`~RecurrentCritics.branched_before`), or each critic rerun along the episode with ``a_i := mu_i(o_s)``
+        at every step, its states detached between steps (the code, :meth:`~RecurrentCritics.rerun_detached`).
 
         :param stored_inputs: each critic's input of the stored steps ``(n, B, L, in)``
         :param branch_inputs: the same with agent i's own action replaced by its actor's
         :return: ``(n, B, L, 1)``, differentiable in ``branch_inputs``
         """
         if "actor_rerun_detached" in self.items:
-            q_all = []
-            for critic, x in zip(critics, branch_inputs):
-                h, c = critic.initial_state((x.shape[0],))
-                steps = []
-                for t in range(x.shape[1]):
-                    q_t, h, c = critic.step(x[:, t], h.detach(), c.detach())
-                    steps.append(q_t)
-                q_all.append(th.stack(steps, dim=1))
-            return th.stack(q_all)
-        stacked = StackedRecurrent(critics)
-        h, c = stacked.states(stored_inputs)
-        return stacked.step(branch_inputs, h[:, :, :-1], c[:, :, :-1])
+            return critics.rerun_detached(branch_inputs)
+        return critics.branched_before(stored_inputs, branch_inputs)
 
 
 __all__ = ["RecThesisSemantics"]

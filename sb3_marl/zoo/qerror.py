@@ -74,23 +74,12 @@ def q_errors(model: Any, episodes: list[dict[str, np.ndarray]], seed: int = 0) -
         model.observation_model,
         n_envs=len(episodes),
         seed=seed,
-        redraw_noise=model.semantics.redraw_noise,
+        noise_draws=model.semantics.noise_draws,
         recent_window=1,
         device=model.device,
     )
     for k, ep in enumerate(episodes):  # each episode in its own row (one env copy per episode)
-        steps = len(ep["actions"])
-        storage.observations[k, : steps + 1] = ep["obs"]
-        storage.actions[k, :steps] = ep["actions"]
-        storage.rewards[k, :steps] = ep["rewards"]
-        storage.terminated[k, :steps] = ep["terminated"]
-        storage.lengths[k] = steps
-        if storage.stores_obs_noise:
-            storage._draw_obs_noise(np.full(steps + 1, k), np.arange(steps + 1))
-        if storage.stores_act_noise:
-            for i in range(spec.n_agents):
-                observed = model.observation_model.observed_others_actions(storage.rng, ep["actions"], i)
-                storage.observed_actions[i][k, :steps] = observed
+        storage.write_episode(k, ep["obs"], ep["actions"], ep["rewards"], ep["terminated"])
     batch = storage.episodes(np.arange(len(episodes)))
     model.policy.set_training_mode(False)
     with th.no_grad():

@@ -40,7 +40,6 @@ from sb3_marl.common.observation_model import validate_noise
 from sb3_marl.common.off_policy import WrongAlgorithmError
 from sb3_marl.common.utils import keep_freed_memory
 from sb3_marl.envs import (
-    THESIS_TASKS,
     is_known_task,
     make_vec_env,
     task_factory,
@@ -220,9 +219,9 @@ def resolve_hyperparams(args: argparse.Namespace) -> tuple[str, dict[str, Any], 
         raise UserError(str(err)) from None
     env_kwargs = dict(hyperparams.pop("env_kwargs", {}) or {})
     env_kwargs.update(parse_key_values(args.env_kwargs, "--env-kwargs"))
-    if args.task in THESIS_TASKS and ALGOS[algo].thesis_code_tasks_of(hyperparams):
-        # the thesis code's semantics include its tasks (as the library does for a task name; run.yml records it)
-        env_kwargs.setdefault("thesis_code", True)
+    # the thesis code's tasks where the semantics include them (as the library does for a task name; run.yml has it)
+    for key, value in ALGOS[algo].task_kwargs_of(hyperparams, args.task).items():
+        env_kwargs.setdefault(key, value)
     return algo, hyperparams, overrides, env_kwargs
 
 
