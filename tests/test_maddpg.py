@@ -637,7 +637,7 @@ def test_at_most_one_log_table_per_vector_step(capsys):
 def test_the_written_out_adam_step_equals_torch_adam(fused):
     """``adam_step_`` (the compiled agent-model round's optimizer step) against ``torch.optim.Adam`` itself over
     several steps of changing gradients, from the state Adam creates (``_adam_state``) and from a later one."""
-    from sb3_marl.maddpg.agent_models import adam_step_
+    from sb3_marl.maddpg.agent_model_steps import adam_step_
 
     gen = th.Generator().manual_seed(0)
     params = [th.randn(3, 4, generator=gen), th.randn(5, generator=gen)]
@@ -679,7 +679,7 @@ def test_compiled_agent_model_rounds_equal_the_eager_rounds(thesis_code_compat):
     one of 2) against the eager loop of closed-form steps and ``optimizer.step()``, from the same trained weights,
     Adam state and draws under observation and action noise: the weights, Adam's state and the last step's batch,
     losses and logits, over two rounds."""
-    from sb3_marl.maddpg.agent_models import MODEL_STEPS_PER_GRAPH
+    from sb3_marl.maddpg.agent_model_steps import MODEL_STEPS_PER_GRAPH
 
     kwargs = dict(use_agent_models=True, learning_starts=0, model_gradient_steps=7, other_act_tau=2.0)
     model = small_model("spread", other_obs_sigma=0.5, thesis_code_compat=thesis_code_compat, **kwargs).learn(300)
@@ -718,7 +718,7 @@ def test_a_compiled_run_trains_as_the_eager_run():
 
 
 def test_a_failed_compilation_is_announced_and_the_step_runs_eagerly(monkeypatch):
-    import sb3_marl.maddpg.agent_models as agent_models_module
+    import sb3_marl.maddpg.agent_model_steps as agent_models_module
 
     def no_compiler(*args, **kwargs):
         raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
@@ -742,7 +742,7 @@ def test_a_failed_compilation_is_announced_and_the_step_runs_eagerly(monkeypatch
 def test_a_graph_failing_mid_round_hands_the_rest_of_the_round_to_the_eager_steps(monkeypatch):
     """The first graph of a round runs, the second fails to compile: its steps and the later rounds run eagerly,
     continuing from the first graph's weights and Adam state (so the run stays within rounding of the eager run)."""
-    import sb3_marl.maddpg.agent_models as agent_models_module
+    import sb3_marl.maddpg.agent_model_steps as agent_models_module
 
     calls = []
 

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch as th
+from references import sample_model_batch
 from torch.distributions import Categorical, RelaxedOneHotCategorical
 
 from sb3_marl import MADDPG, RecMADDPG
@@ -179,7 +180,7 @@ def test_agent_model_losses_targets_and_gradients_under_noise(compat, temperatur
     model = trained(
         MADDPG, "reference", use_agent_models=True, thesis_code_compat=compat, gumbel_temperature=temperature, **NOISE
     )
-    batch = model._sample_model_batch()
+    batch = sample_model_batch(model)
     policy = model.policy
     # under action noise agent i's observed a_j differs from a_j itself: the models must learn what i observes
     assert not th.allclose(batch.actions[0][:, policy.act_slices[1]], batch.actions[1][:, policy.act_slices[1]])
@@ -439,7 +440,7 @@ def test_compat_agent_models_sample_recent_episodes_as_the_thesis_code():
     )
     model.replay_buffer = coded_buffer(lengths)
     model.model_batch_size = 100_000
-    freq = frequencies(model._sample_model_batch(), len(lengths))
+    freq = frequencies(sample_model_batch(model), len(lengths))
     # the last 3 episode rows allocated: episodes 4 and 5, and the running one (empty, never drawn)
     expected = np.zeros((len(lengths), 25))
     expected[4:] = thesis_code_probabilities([5, 25])

@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
+from references import lstm_cell_reference, recurrent_states
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.common.observation_model import OtherAgentsObservationModel
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.rec_maddpg import MlpLstmPolicy, RecurrentCritic
-from sb3_marl.rec_maddpg.policies import lstm_cell, lstm_cell_reference
+from sb3_marl.rec_maddpg.policies import lstm_cell
 
 SMALL = dict(batch_size=8, learning_starts=100, buffer_size=200, model_batch_size=16, model_gradient_steps=2)
 
@@ -123,7 +124,7 @@ def test_states_and_step_equal_the_torch_lstm():
         critic.c0.normal_()
     x = th.randn(3, 6, 7)
     q, h_seq = critic.sequence(x)
-    h_all, c_all = critic.states(x)
+    h_all, c_all = recurrent_states(critic, x)
     cell = th.nn.LSTMCell(16, 16)
     cell.weight_ih.data, cell.weight_hh.data = critic.lstm.weight_ih_l0.data, critic.lstm.weight_hh_l0.data
     cell.bias_ih.data, cell.bias_hh.data = critic.lstm.bias_ih_l0.data, critic.lstm.bias_hh_l0.data

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
+from references import pad_inputs, sample_model_batch, segment_log_prob_and_entropy
 from torch import nn
 
 from sb3_marl import MADDPG
@@ -13,7 +14,8 @@ from sb3_marl.common.distributions import (
     relaxed_log_prob_split,
     softmax_split,
 )
-from sb3_marl.common.stacked import NARROW_OUTPUT_MAX, NARROW_ROWS_MIN, SegmentedSimplex, StackedMLP, affine
+from sb3_marl.common.simplex import SegmentedSimplex
+from sb3_marl.common.stacked import NARROW_OUTPUT_MAX, NARROW_ROWS_MIN, StackedMLP, affine
 
 IN_DIMS, OUT_DIMS, ARCH = (3, 11, 7), (3, 5, 8), (16, 16)
 
@@ -35,7 +37,7 @@ def test_stacked_mlp_members_equal_plain_mlps():
     th.manual_seed(0)
     stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
     inputs = [th.randn(4, 6, d) for d in IN_DIMS]
-    out = stack(stack.pad_inputs(inputs))
+    out = stack(pad_inputs(stack, inputs))
     assert out.shape == (3, 4, 6, 8)
     for g, x in enumerate(inputs):
         expected = _plain_mlp(stack, g)(x)
@@ -87,7 +89,7 @@ def test_stacked_mlp_members_equal_plain_mlps_through_the_narrow_output_layer():
     th.manual_seed(2)
     stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
     inputs = [th.randn(2 * NARROW_ROWS_MIN, d) for d in IN_DIMS]
-    out = stack(stack.pad_inputs(inputs))
+    out = stack(pad_inputs(stack, inputs))
     assert type(out.grad_fn).__name__ != "BaddbmmBackward0"
     weights = th.randn(out.shape)
     for g in range(len(IN_DIMS)):
@@ -119,7 +121,7 @@ def test_padding_gets_no_gradient_and_adam_keeps_it_zero():
     opt = th.optim.Adam(stack.parameters(), lr=0.1, foreach=True)
     for _ in range(5):
         inputs = [th.randn(32, d) for d in IN_DIMS]
-        out = stack(stack.pad_inputs(inputs))
+        out = stack(pad_inputs(stack, inputs))
         loss = sum((out[g, :, : OUT_DIMS[g]] ** 2).sum() for g in range(3))
         opt.zero_grad()
         loss.backward()
@@ -135,7 +137,7 @@ def test_clip_grad_norm_per_member_equals_torch_on_each_member():
     stack = StackedMLP(IN_DIMS, OUT_DIMS, ARCH)
     plains = [_plain_mlp(stack, g) for g in range(3)]
     inputs = [th.randn(8, d) * (10.0 if g == 1 else 0.01) for g, d in enumerate(IN_DIMS)]
-    out = stack(stack.pad_inputs(inputs))
+    out = stack(pad_inputs(stack, inputs))
     sum(out[g, :, : OUT_DIMS[g]].sum() for g in range(3)).backward()
     norms = stack.clip_grad_norm_(50.0)
     for g, plain in enumerate(plains):
@@ -167,8 +169,7 @@ def _assert_layout_equals_per_member_functions(
     actions = layout.softmax(logits)
     values = th.softmax(th.randn(4, 7, sum(dims)), -1) + 0.01  # any positive points
     offsets = np.cumsum([0, *dims])
-    log_prob = layout.per_member(layout.log_prob_and_entropy(logits, values, temperature=1.0)[0])
-    entropy = layout.per_member(layout.entropy(logits))
+    log_prob, entropy = (layout.per_member(x) for x in segment_log_prob_and_entropy(layout, logits, values, 1.0))
     for g, split in enumerate(SPLITS):
         member_logits = logits[g, ..., : dims[g]]
         part = values[..., offsets[g] : offsets[g + 1]]
@@ -216,7 +217,7 @@ def test_entropy_gradient_is_finite_with_padding():
     layout = SegmentedSimplex(SPLITS, width=8)
     logits = _stacked_logits(2).requires_grad_(True)
     values = th.softmax(th.randn(4, 7, 19), -1)
-    (layout.entropy(logits).sum() + layout.log_prob_and_entropy(logits, values)[0].sum()).backward()
+    sum(x.sum() for x in segment_log_prob_and_entropy(layout, logits, values)).backward()
     assert th.isfinite(logits.grad).all()
 
 
@@ -226,15 +227,28 @@ def _model(task: str, **kwargs) -> MADDPG:
     return MADDPG("MlpPolicy", task, **kwargs).learn(200)
 
 
-@pytest.mark.parametrize("task", ["speaker_listener", "spread"])
-def test_agent_model_losses_equal_the_per_pair_loss(task):
-    model = _model(task, model_entropy_coef=0.1)
-    batch = model._sample_model_batch()
-    losses, logits = model._agent_model_losses(batch)
-    for k, (i, j) in enumerate(model.policy.model_pairs):
-        loss, member_logits = model._agent_model_loss(i, j, batch.obs[i], batch.actions[i])
-        assert losses[k].item() == pytest.approx(loss.item(), rel=1e-5, abs=1e-5)
-        th.testing.assert_close(logits[k, :, : member_logits.shape[-1]], member_logits, rtol=1e-5, atol=1e-6)
+@pytest.mark.parametrize("temperature", [1.0, 0.7])
+def test_the_readable_agent_model_loss_is_eq_2_27_with_torchs_distributions(temperature):
+    """Eq 2.27 for one model, ``-E[log mu_hat(a | o) + lambda H]``, against torch's RelaxedOneHotCategorical and
+    Categorical on every sub-space (a reference split 5 + 10), away from the 1e-8 clamp."""
+    from torch.distributions import Categorical, RelaxedOneHotCategorical
+
+    from sb3_marl.maddpg.agent_models import agent_model_loss
+
+    g = th.Generator().manual_seed(4)
+    split = (5, 10)
+    logits = th.randn(64, 15, generator=g)
+    a_obs = th.cat([th.softmax(th.randn(64, k, generator=g), -1) for k in split], -1)
+    got = agent_model_loss(logits, a_obs, split, temperature, entropy_coef=0.3)
+    log_p, entropy, start = 0.0, 0.0, 0
+    for k in split:
+        part = slice(start, start + k)
+        log_p = log_p + RelaxedOneHotCategorical(th.tensor(temperature), logits=logits[:, part]).log_prob(
+            a_obs[:, part]
+        )
+        entropy = entropy + Categorical(logits=logits[:, part]).entropy()
+        start += k
+    assert got.item() == pytest.approx(-(log_p.mean() + 0.3 * entropy.mean()).item(), rel=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -248,7 +262,7 @@ def test_closed_form_agent_model_gradients_equal_autograd(task, compat):
     policy = model.policy
     pairs = model._model_pairs()
     trained = th.tensor([pair in pairs for pair in policy.model_pairs], dtype=th.float32)
-    batch = model._sample_model_batch()
+    batch = sample_model_batch(model)
     losses, logits = model._agent_model_losses(batch)
     policy.model_optimizer.zero_grad()
     (losses * trained).sum().backward()

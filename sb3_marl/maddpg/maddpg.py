@@ -410,7 +410,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         )
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
         self.policy = self.policy.to(self.device)
-        self._choose_model_step()
+        self._choose_model_round()
         self.train_freq = TrainFreq(
             int(self.train_freq if isinstance(self.train_freq, int) else self.train_freq.frequency),
             TrainFrequencyUnit.STEP,
@@ -423,7 +423,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
             "semantics",
             "_last_model_step",
             "_compile_fallback",
-            "_model_step",
+            "_model_round",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

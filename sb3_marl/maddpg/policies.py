@@ -19,7 +19,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_marl.common.distributions import gumbel_softmax_split, softmax_split
-from sb3_marl.common.stacked import SegmentedSimplex, StackedMember, StackedMLP
+from sb3_marl.common.simplex import SegmentedSimplex
+from sb3_marl.common.stacked import StackedMember, StackedMLP
 from sb3_marl.envs.agents import BOX, AgentSpec
 
 CRITIC_INPUTS = ("joint", "local")

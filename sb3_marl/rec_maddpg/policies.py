@@ -15,17 +15,11 @@ from sb3_marl.common.stacked import affine
 from sb3_marl.maddpg.policies import MADDPGPolicy
 
 
-def lstm_cell_reference(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """``nn.LSTM``'s cell from its pre-activations ``gates = W_ih x + b_ih + W_hh h + b_hh`` ``(..., 4H)`` (gate order
-    i, f, g, o): ``c' = s(f) c + s(i) tanh(g)``, ``h' = s(o) tanh(c')``. The plain reference of :func:`lstm_cell`."""
-    i, f, g, o = gates.chunk(4, dim=-1)
-    c_new = th.sigmoid(f) * c + th.sigmoid(i) * th.tanh(g)
-    return th.sigmoid(o) * th.tanh(c_new), c_new
-
-
 def lstm_cell(gates: th.Tensor, c: th.Tensor, cell_input_doubled: bool = False) -> tuple[th.Tensor, th.Tensor]:
-    """:func:`lstm_cell_reference` (the same inputs, the same values to float rounding, tested), computed with one
-    sigmoid: ``tanh(x) = 2 sigmoid(2x) - 1`` (see docs/performance.md).
+    """``nn.LSTM``'s cell from its pre-activations ``gates = W_ih x + b_ih + W_hh h + b_hh`` ``(..., 4H)`` (gate order
+    i, f, g, o): ``c' = s(f) c + s(i) tanh(g)``, ``h' = s(o) tanh(c')``, computed with one sigmoid:
+    ``tanh(x) = 2 sigmoid(2x) - 1`` (see docs/performance.md; ``tests/references.py`` has the plain twin, tested equal
+    to it and to torch's ``LSTMCell``).
 
     :param cell_input_doubled: the ``g`` block of ``gates`` is already doubled (:func:`cell_input_doubling` applied
         to the weights once per pass, as the stacked passes do, instead of to the gates at every step)
@@ -101,12 +95,6 @@ class RecurrentNet(nn.Module):
         with _float32_cudnn_rnn(z.is_cuda):
             out, _ = self.lstm(z, (h0.contiguous(), c0.contiguous()))
         return self.head(out), out
-
-    def states(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """All LSTM states along episodes ``x`` ``(B, L, in)``: ``h``, ``c`` ``(B, L + 1, H)``, index 0 the initial
-        state and index t the state after step t. No gradient (targets and branched actor losses only)."""
-        h, c = StackedRecurrent([self]).states(x.unsqueeze(0))
-        return h[0], c[0]
 
     def step(self, x: th.Tensor, h: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """One step from ``(h, c)`` for inputs ``x`` with any leading shape (e.g. every (b, t) at once).
@@ -441,5 +429,4 @@ __all__ = [
     "RecurrentNet",
     "StackedRecurrent",
     "lstm_cell",
-    "lstm_cell_reference",
 ]
