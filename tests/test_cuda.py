@@ -83,7 +83,7 @@ def test_resume_on_cuda_with_deterministic_kernels_gives_the_results_of_a_straig
     (``torch.use_deterministic_algorithms(True)``, ``CUBLAS_WORKSPACE_CONFIG=:4096:8``) make the rest repeatable."""
     wrapper = (
         "import sys, torch; torch.use_deterministic_algorithms(True); "
-        "from sb3_marl.zoo.train import main; sys.exit(main(sys.argv[1:]))"
+        "from sb3_marl.zoo.cli import main; sys.exit(main(sys.argv[1:]))"
     )
     env = dict(os.environ, CUBLAS_WORKSPACE_CONFIG=":4096:8")
     logs = tmp_path / "logs"

@@ -27,7 +27,7 @@ from sb3_marl.common import callbacks as callbacks_module
 from sb3_marl.common.callbacks import EnvStepEvalCallback, OutputFolderRemovedError
 from sb3_marl.envs import make_vec_env
 from sb3_marl.zoo import checkpoint as ckpt
-from sb3_marl.zoo import enjoy, sweep, train
+from sb3_marl.zoo import cli, enjoy, sweep, train
 
 FAST = ["--n-envs", "8", "-params", "learning_starts:300", "batch_size:32", "buffer_size:5000"]
 FAST += ["model_gradient_steps:2"]
@@ -35,7 +35,7 @@ SHORT = ["--task", "speaker_listener", "--algo", "maddpg", *FAST, "-n", "1200", 
 
 
 def zoo(tmp_path, *args: str) -> int:
-    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+    return cli.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 
 
 def _cli(tmp_path, *args: str) -> list[str]:
@@ -253,12 +253,12 @@ def test_folders_that_cannot_be_written_are_one_message(tmp_path, capsys):
         for flags in (["-f", str(ro / "logs")], ["-f", str(tmp_path / "ok"), "-tb", str(ro / "tb")]):
             capsys.readouterr()
             args = ["--task", "speaker_listener", "--algo", "maddpg", "-n", "100", *flags, "-v", "0"]
-            assert train.main(args) == 2
+            assert cli.main(args) == 2
             err = capsys.readouterr().err
             assert err.startswith("error: ") and "cannot write in" in err and "Traceback" not in err
         assert not os.path.exists(tmp_path / "ok" / "maddpg")  # no half-written run folder
     (tmp_path / "afile").write_text("x")
-    assert train.main(["--task", "speaker_listener", "-n", "100", "-f", str(tmp_path / "afile" / "logs")]) == 2
+    assert cli.main(["--task", "speaker_listener", "-n", "100", "-f", str(tmp_path / "afile" / "logs")]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
 
 

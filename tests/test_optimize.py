@@ -63,7 +63,7 @@ def test_a_study_continues_from_its_storage_and_its_best_entry_trains(tmp_path, 
     assert entry["learning_starts"] == 100 and "compile_agent_models" not in entry  # -params kept; length decides
     # the zoo trains it as it is
     args = ["-f", str(tmp_path / "logs"), "-v", "0", *TASK, "-conf", str(best_file), "--eval-freq", "0"]
-    assert train.main(args) == 0
+    assert cli.main(args) == 0
     config = yaml.safe_load((tmp_path / "logs" / "maddpg" / "pointer_1" / "pointer" / "config.yml").read_text())
     assert config["learning_rate"] == pytest.approx(entry["learning_rate"]) and config["n_timesteps"] == 600
 

@@ -23,8 +23,8 @@ from sb3_marl.envs import (
     register_task,
     task_factory,
 )
-from sb3_marl.zoo import enjoy, report, sweep, train
-from sb3_marl.zoo.cli import task_folder_name
+from sb3_marl.zoo import cli, enjoy, report, sweep
+from sb3_marl.zoo.common import task_folder_name
 
 EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
 SMALL = ["-params", "learning_starts:200", "batch_size:16", "buffer_size:2000", "train_freq:50"]
@@ -38,7 +38,7 @@ def own_task_importable(monkeypatch):
 
 
 def zoo(tmp_path, *args: str) -> int:
-    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+    return cli.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 
 
 def test_an_entry_point_and_a_registered_name_build_the_same_task():

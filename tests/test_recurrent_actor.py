@@ -18,7 +18,7 @@ from sb3_marl import RecMADDPG
 from sb3_marl.common.callbacks import evaluate_batch
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.rec_maddpg import RecurrentActors
-from sb3_marl.zoo import enjoy, sweep, train
+from sb3_marl.zoo import cli, enjoy, sweep
 from sb3_marl.zoo.config import algo_label, resolve_algo
 from sb3_marl.zoo.qerror import collect_episodes
 
@@ -183,8 +183,8 @@ def test_zoo_variant_label_folder_and_sweep_cells(tmp_path, capsys):
     common += ["2", "--seed", "1", "-v", "0", "-f", str(logs)]
     fast = ["-params", "learning_starts:200", "batch_size:4"]
     # the variant, and the same run spelled with policy_kwargs: both under the variant's name
-    assert train.main([*common, "--algo", "rec_maddpg_lstm_actor", *fast]) == 0
-    assert train.main([*common, "--algo", "rec_maddpg", *fast, "policy_kwargs:dict(recurrent_actor=True)"]) == 0
+    assert cli.main([*common, "--algo", "rec_maddpg_lstm_actor", *fast]) == 0
+    assert cli.main([*common, "--algo", "rec_maddpg", *fast, "policy_kwargs:dict(recurrent_actor=True)"]) == 0
     runs = sorted(p.name for p in (logs / "rec_maddpg_lstm_actor").iterdir())
     assert runs == ["speaker_listener_1", "speaker_listener_2"]
     run = yaml.safe_load((logs / "rec_maddpg_lstm_actor" / "speaker_listener_1" / "run.yml").read_text())
@@ -214,7 +214,7 @@ def test_zoo_variant_label_folder_and_sweep_cells(tmp_path, capsys):
         total, done = total + reward, terminated or truncated
     assert printed == pytest.approx(total, abs=0.006) and gif.stat().st_size > 0
     # maddpg has no recurrent policy: one message, exit 2, nothing written
-    assert train.main([*common, "--algo", "maddpg", *fast, "policy_kwargs:dict(recurrent_actor=True)"]) == 2
+    assert cli.main([*common, "--algo", "maddpg", *fast, "policy_kwargs:dict(recurrent_actor=True)"]) == 2
     assert "recurrent_actor belong to rec_maddpg" in capsys.readouterr().err
     assert not (logs / "maddpg").exists()
     # sweeps take the variant as an algorithm of its own

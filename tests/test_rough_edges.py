@@ -13,7 +13,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from sb3_marl import MADDPG
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, register_task
-from sb3_marl.zoo import enjoy, train
+from sb3_marl.zoo import cli, enjoy
 from sb3_marl.zoo.config import constructor_types
 from sb3_marl.zoo.params import CONSTRUCTOR_TYPES, PARAM_TYPES, POLICY_KWARGS, RUN_KEYS
 
@@ -28,7 +28,7 @@ def own_task_importable(monkeypatch):
 
 
 def zoo(tmp_path, *args: str) -> int:
-    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+    return cli.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 
 
 # -- 5. mistakes answered before torch is imported -----------------------------------------------------------------

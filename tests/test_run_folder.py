@@ -18,7 +18,7 @@ import yaml
 
 from sb3_marl.common import callbacks as callbacks_module
 from sb3_marl.zoo import checkpoint as ckpt
-from sb3_marl.zoo import sweep, train
+from sb3_marl.zoo import cli, sweep
 from sb3_marl.zoo.run_lock import LOCK_FILE, RunLock, holder_of
 
 FAST = [
@@ -38,7 +38,7 @@ class Killed(BaseException):
 
 
 def zoo(tmp_path, *args: str) -> int:
-    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+    return cli.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 
 
 def interrupted_run(tmp_path, monkeypatch, name: str, kill_at: int = 600, save_freq: int = 400) -> str:

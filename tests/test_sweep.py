@@ -18,7 +18,7 @@ from toy_envs import FiveStepEnv
 
 from sb3_marl import MADDPG, RecMADDPG
 from sb3_marl.envs import MultiAgentEnv
-from sb3_marl.zoo import qerror, report, sweep, train
+from sb3_marl.zoo import cli, qerror, report, sweep
 from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
 
 
@@ -246,7 +246,7 @@ def test_qerror_on_a_toy_case_with_known_returns(algo):
 def test_qerror_cli_on_a_zoo_run(tmp_path, capsys):
     logs = str(tmp_path / "logs")
     assert (
-        train.main(
+        cli.main(
             [
                 "-f",
                 logs,

@@ -272,14 +272,14 @@ def test_world_state_helper_reads_the_mpe2_world():
 def test_zoo_records_the_code_tasks_in_run_yml_and_config_yml(tmp_path):
     import yaml
 
-    from sb3_marl.zoo import train
+    from sb3_marl.zoo import cli
 
     logs = str(tmp_path / "logs")
     common = ["--task", "spread", "--algo", "maddpg", "-n", "300", "--eval-freq", "300", "--eval-episodes", "2"]
     common += ["--n-envs", "4", "-f", logs, "-v", "0", "--save-freq", "300"]
-    assert train.main([*common, "-params", "thesis_code_compat:True"]) == 0  # the algorithm and its tasks
-    assert train.main([*common, "--env-kwargs", "thesis_code:True"]) == 0  # the tasks only
-    assert train.main(common) == 0
+    assert cli.main([*common, "-params", "thesis_code_compat:True"]) == 0  # the algorithm and its tasks
+    assert cli.main([*common, "--env-kwargs", "thesis_code:True"]) == 0  # the tasks only
+    assert cli.main(common) == 0
     recorded = []
     for n in (1, 2, 3):
         run = yaml.safe_load(open(f"{logs}/maddpg/spread_{n}/run.yml"))

@@ -68,7 +68,7 @@ def test_a_wheel_install_ships_the_hyperparameters(tmp_path):
 
 
 def zoo(tmp_path, *args: str) -> int:
-    return train.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
+    return cli.main(["-f", str(tmp_path / "logs"), "-v", "0", *args])
 
 
 @pytest.mark.parametrize("task", ["speaker_listener", "reference", "spread"])
@@ -124,7 +124,7 @@ def test_train_writes_the_run_layout(tmp_path, task):
 def test_tensorboard_tags(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    rc = train.main(
+    rc = cli.main(
         [
             "-f",
             str(tmp_path / "logs"),
@@ -257,7 +257,7 @@ def test_ctrl_c_writes_a_checkpoint_and_the_run_continues(tmp_path):
     step = int(os.path.basename(state).split("_")[2])
     assert step > 0
     assert not (run / "speaker_listener.zip").exists()
-    assert train.main(["--resume", str(run), "-v", "0"]) == 0  # continues to the same total
+    assert cli.main(["--resume", str(run), "-v", "0"]) == 0  # continues to the same total
     model = MADDPG.load(run / "speaker_listener.zip")
     assert model.num_timesteps == 30000 and model._n_updates > 0
 
@@ -313,7 +313,7 @@ def test_user_errors_exit_2_with_a_message(tmp_path, capsys, args, message):
 
 def test_unknown_algo_exits_2(capsys):
     with pytest.raises(SystemExit) as exc:
-        train.main(["--task", "spread", "--algo", "ppo"])
+        cli.main(["--task", "spread", "--algo", "ppo"])
     assert exc.value.code == 2
     choices = "'rec_maddpg', 'maddpg', 'rec_maddpg_lstm_actor'"
     assert f"invalid choice: 'ppo' (choose from {choices})" in capsys.readouterr().err
@@ -598,9 +598,9 @@ def test_a_compiling_run_says_so_in_its_header_and_an_eager_one_does_not(tmp_pat
     # no update round within 200 env steps: nothing compiles, only the header is under test
     common = ["--task", "spread", "--algo", "maddpg", "-n", "200", "--eval-freq", "0", "-f", str(tmp_path / "logs")]
     params = ["-params", "learning_starts:100000", "n_envs:2"]
-    assert train.main([*common, "--run-name", "c", *params, "compile_agent_models:True"]) == 0
+    assert cli.main([*common, "--run-name", "c", *params, "compile_agent_models:True"]) == 0
     assert "Agent models: compiled update rounds" in capsys.readouterr().out
-    assert train.main([*common, "--run-name", "e", *params, "compile_agent_models:False"]) == 0
+    assert cli.main([*common, "--run-name", "e", *params, "compile_agent_models:False"]) == 0
     assert "Agent models:" not in capsys.readouterr().out
 
 

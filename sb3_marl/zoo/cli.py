@@ -1,19 +1,20 @@
 """The zoo's command line, parsed and checked before anything heavy is imported: a mistake costs no torch import.
 
-Only the standard library (and :mod:`sb3_marl.zoo.params`, PyYAML) is imported here; the checks that need the
-algorithms or the tasks run in :mod:`sb3_marl.zoo.train`.
+Only the standard library (and :mod:`sb3_marl.zoo.params`, PyYAML; :mod:`sb3_marl.zoo.common`) is imported here at
+module level; the checks that need the algorithms or the tasks run in :mod:`sb3_marl.zoo.train`, which :func:`main`
+imports after its own checks (and :mod:`sb3_marl.zoo.optimize` for ``-optimize``); neither imports this module
+back, so that the zoo's imports form no circle (``tests/test_zoo_imports.py``).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import importlib.util
 import os
 import re
 import sys
-import tempfile
 
+from sb3_marl.zoo.common import UserError
 from sb3_marl.zoo.params import ParamError, check_params
 
 #: every ``--algo`` name: the algorithms of :data:`sb3_marl.zoo.config.ALGOS` and their variants (``VARIANTS``)
@@ -35,28 +36,6 @@ best_model.zip, evaluations.npz, monitor.csv, checkpoints, <task>/config.yml, <t
 TensorBoard to <tensorboard-log>/<task>/<ALGO>_<N>. Every frequency counts env steps (one joint step of all
 agents), whatever --n-envs is. -optimize tunes the hyperparameters with Optuna instead (docs/zoo.md).
 """
-
-
-#: marks a folder as a zoo run and records its progress
-RUN_FILE = "run.yml"
-
-
-class UserError(Exception):
-    """A mistake on the command line: printed as one message, exit code 2."""
-
-
-def task_folder_name(task: str) -> str:
-    """The task's name in run folders and TensorBoard (rl_zoo3 turns ``/`` of an env id into ``-``; so is ``:``)."""
-    return task.replace("/", "-").replace(":", "-")
-
-
-def import_gym_packages(modules: list[str]) -> None:
-    """Import the ``--gym-packages`` modules (rl_zoo3's flag), e.g. ones that register own tasks."""
-    for name in modules:
-        try:
-            importlib.import_module(name)
-        except ImportError as err:
-            raise UserError(f"--gym-packages {name}: cannot import it ({err})") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -193,26 +172,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def check_writable_folder(path: str, flag: str) -> None:
-    """``path`` is a folder we can write in, or one we can create: a UserError naming it otherwise. Nothing stays
-    written (a temporary file in the nearest existing folder, removed at once)."""
-    existing = os.path.abspath(path)
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not os.path.isdir(existing):
-        raise UserError(f"{flag} {path}: {existing} is a file, not a folder")
-    check_can_write_in(existing, f"{flag} {path}")
-
-
-def check_can_write_in(folder: str, what: str) -> None:
-    """A temporary file in ``folder``, removed at once; a UserError starting with ``what`` when it cannot be."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as err:
-        raise UserError(f"{what}: cannot write in {folder} ({err.strerror or err})") from None
-
-
 def mpe2_module_names() -> tuple[str, ...]:
     """mpe2's environment modules (``simple_spread_v4``, ...) read from its package folder, without importing it."""
     spec = importlib.util.find_spec("mpe2")
@@ -298,6 +257,26 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from sb3_marl.zoo.train import run_command  # torch, SB3 and the tasks: after the cheap checks
-
     return run_command(args, parser, argv)
+
+
+def run_command(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    """Train, or with ``-optimize`` tune, a checked command line; a user's mistake is one message and exit code 2.
+
+    :param args: the parsed command line, checked by :func:`check_arguments`
+    :param parser: its parser (for ``parser.error``)
+    :param argv: the command line as given (recorded in the run folder)
+    :return: the exit code
+    """
+    # torch, SB3 and the tasks: after the cheap checks
+    from sb3_marl.zoo.train import USER_ERRORS, train
+
+    try:
+        if args.optimize_hyperparameters:
+            from sb3_marl.zoo.optimize import optimize
+
+            return optimize(args, argv)
+        return train(args, parser, argv)
+    except USER_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2

@@ -13,15 +13,8 @@ import sys
 import numpy as np
 import yaml
 
-from sb3_marl.zoo.cli import (
-    ALGO_NAMES,
-    RUN_FILE,
-    UserError,
-    check_can_write_in,
-    import_gym_packages,
-    task_folder_name,
-    task_problem,
-)
+from sb3_marl.zoo.cli import ALGO_NAMES, task_problem
+from sb3_marl.zoo.common import RUN_FILE, UserError, check_can_write_in, import_gym_packages, task_folder_name
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -36,16 +36,10 @@ from stable_baselines3.common.logger import configure
 
 from sb3_marl.common.callbacks import EnvStepEvalCallback
 from sb3_marl.envs import make_vec_env
-from sb3_marl.zoo.cli import UserError, import_gym_packages, task_folder_name
+from sb3_marl.zoo.common import UserError, check_writable_folder, import_gym_packages, task_folder_name, yaml_safe
 from sb3_marl.zoo.config import algo_label
 from sb3_marl.zoo.hyperparams_opt import HYPERPARAMS_SAMPLER
-from sb3_marl.zoo.train import (
-    _yaml_safe,
-    build_model,
-    check_writable_folder,
-    default_threads,
-    resolve_hyperparams,
-)
+from sb3_marl.zoo.train import build_model, default_threads, resolve_hyperparams
 
 
 @dataclass
@@ -176,7 +170,7 @@ def objective(tuning: Tuning, trial: Any) -> float:
     sampled = HYPERPARAMS_SAMPLER[tuning.label](trial)
     hyperparams = {**tuning.base, **sampled}
     hyperparams["policy_kwargs"] = {**tuning.base.get("policy_kwargs", {}), **sampled.get("policy_kwargs", {})}
-    trial.set_user_attr("hyperparams", _yaml_safe(hyperparams))
+    trial.set_user_attr("hyperparams", yaml_safe(hyperparams))
     seed = tuning.seed + trial.number
     options = dict(backend=tuning.backend, env_wrapper=hyperparams.get("env_wrapper"), **tuning.env_kwargs)
     env = make_vec_env(tuning.task, n_envs=int(hyperparams.get("n_envs", 1)), seed=seed, **options)

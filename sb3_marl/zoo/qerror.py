@@ -23,8 +23,8 @@ import yaml
 
 from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.envs import make_vec_env
+from sb3_marl.zoo.common import RUN_FILE
 from sb3_marl.zoo.config import ALGOS
-from sb3_marl.zoo.train import RUN_FILE
 
 
 def collect_episodes(model: Any, env: Any) -> list[dict[str, np.ndarray]]:

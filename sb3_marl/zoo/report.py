@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_marl.zoo.cli import task_folder_name
+from sb3_marl.zoo.common import task_folder_name
 from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
 from sb3_marl.zoo.sweep import RESULTS_FILE
 

@@ -41,15 +41,8 @@ import numpy as np
 import yaml
 
 from sb3_marl.common.thesis_code_items import select_items, selection_label
-from sb3_marl.zoo.cli import (
-    ALGO_NAMES,
-    BACKENDS,
-    RUN_FILE,
-    UserError,
-    import_gym_packages,
-    task_folder_name,
-    task_problem,
-)
+from sb3_marl.zoo.cli import ALGO_NAMES, BACKENDS, task_problem
+from sb3_marl.zoo.common import RUN_FILE, UserError, import_gym_packages, task_folder_name
 from sb3_marl.zoo.run_lock import describe, holder_of
 
 RESULTS_FILE = "sweep_results.csv"

@@ -48,13 +48,13 @@ from sb3_marl.envs import (
 )
 from sb3_marl.envs.batched import BatchedParticleVecEnv
 from sb3_marl.zoo import checkpoint as ckpt
-from sb3_marl.zoo.cli import (
+from sb3_marl.zoo.common import (
     RUN_FILE,
     UserError,
     check_writable_folder,
     import_gym_packages,
-    main,  # the zoo's entry point (parses, checks, then run_command); train.main stays importable
     task_folder_name,
+    yaml_safe,
 )
 from sb3_marl.zoo.config import (
     ALGOS,
@@ -75,6 +75,8 @@ from sb3_marl.zoo.run_lock import RunFolderInUse, RunLock
 
 #: runs of at least this many env steps compile the agent-model step unless their hyperparameters say otherwise
 COMPILE_MIN_TIMESTEPS = 300_000
+#: the errors a command answers with their message alone and exit code 2 (:func:`sb3_marl.zoo.cli.run_command`)
+USER_ERRORS = (UserError, ConfigError, ckpt.CheckpointWriteError, OutputFolderRemovedError)
 
 
 class Terminated(KeyboardInterrupt):
@@ -159,16 +161,6 @@ def next_tensorboard_dir(path: str) -> str:
     while os.path.exists(f"{base}_restart{k}"):
         k += 1
     return f"{base}_restart{k}"
-
-
-def _yaml_safe(hyperparams: dict[str, Any]) -> dict[str, Any]:
-    out = dict(hyperparams)
-    if "policy_kwargs" in out:
-        kwargs = dict(out["policy_kwargs"])
-        if "activation_fn" in kwargs:
-            kwargs["activation_fn"] = f"nn.{kwargs['activation_fn'].__name__}"
-        out["policy_kwargs"] = kwargs
-    return out
 
 
 def _write_yaml(path: str, data: Any) -> None:
@@ -280,7 +272,7 @@ def resolve_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> di
         "tensorboard_root": tb_root,
         "trained_agent": args.trained_agent,
         # what -i's saved model takes from the command line (its other hyperparameters are the file's)
-        "trained_agent_overrides": _yaml_safe(overrides) if args.trained_agent else {},
+        "trained_agent_overrides": yaml_safe(overrides) if args.trained_agent else {},
         "device": args.device or "cpu",
         "backend": args.backend,
         "vec_env": args.vec_env or "dummy",
@@ -346,7 +338,7 @@ def write_run_files(
     hold_run_folder(run["run_dir"], locks, argv)
     run_dir, task = run["run_dir"], task_folder_name(run["task"])
     os.makedirs(os.path.join(run_dir, task), exist_ok=True)
-    _write_yaml(os.path.join(run_dir, task, "config.yml"), _yaml_safe(hyperparams))
+    _write_yaml(os.path.join(run_dir, task, "config.yml"), yaml_safe(hyperparams))
     _write_yaml(os.path.join(run_dir, task, "args.yml"), {k: v for k, v in vars(args).items()})
     with open(os.path.join(run_dir, "command.txt"), "w") as f:
         f.write("python -m sb3_marl.zoo " + " ".join(shlex.quote(a) for a in argv) + "\n")
@@ -355,7 +347,7 @@ def write_run_files(
 
 def save_run_file(run: dict[str, Any]) -> None:
     data = {k: v for k, v in run.items() if k != "run_dir"}
-    data["hyperparams"] = _yaml_safe(run["hyperparams"])
+    data["hyperparams"] = yaml_safe(run["hyperparams"])
     _write_yaml(os.path.join(run["run_dir"], RUN_FILE), data)
 
 
@@ -377,8 +369,42 @@ def env_backend_line(env: Any, requested: str, env_wrapper: Any, task: str = "")
     return "mpe2 backend (the batched backend does not implement this task or its env_kwargs)"
 
 
-def build_model(run: dict[str, Any], env: Any, verbose: int) -> Any:
-    cls = ALGOS[run["algo"]]
+def build_envs(run: dict[str, Any], seed: int | None, envs: list[Any]) -> tuple[Any, Any]:
+    """The run's training envs and its evaluation envs (None for a run without evaluations, ``--eval-freq 0``).
+
+    :param run: the run's settings (:func:`resolve_run`)
+    :param seed: the training envs' seed; None for a resumed run, whose env states its checkpoint holds
+    :param envs: each env is appended as soon as it is made, so that the caller closes it when the next one fails
+    :return: ``(env, eval_env)``
+    :raise UserError: the task does not take these arguments
+    """
+    hp = run["hyperparams"]
+    try:
+        backend = run.get("backend", "mpe2")  # runs written before the batched backend used mpe2
+        env_options = dict(backend=backend, env_wrapper=hp.get("env_wrapper"), **run["env_kwargs"])
+        vec_env_cls = SubprocVecEnv if run.get("vec_env") == "subproc" else DummyVecEnv
+        n_envs = int(hp.get("n_envs", 1))
+        env = make_vec_env(run["task"], n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls, **env_options)
+        envs.append(env)
+        eval_env = None
+        if run["eval_freq"] > 0:
+            eval_env = make_vec_env(run["task"], n_envs=run["eval_episodes"], **env_options)
+            envs.append(eval_env)
+    except (ValueError, TypeError) as err:
+        raise UserError(str(err)) from None
+    return env, eval_env
+
+
+def build_model(run: dict[str, Any], env: Any, verbose: int, cls: type | None = None) -> Any:
+    """The run's model on ``env``: its algorithm with its hyperparameters, or its ``--trained-agent`` loaded.
+
+    :param run: the run's settings (:func:`resolve_run`)
+    :param env: the training envs (:func:`build_envs`)
+    :param verbose: the model's verbosity
+    :param cls: the class to build, a subclass of the run's algorithm (default: the algorithm itself)
+    :raise UserError: hyperparameters the algorithm refuses, or a trained agent that does not fit
+    """
+    cls = cls or ALGOS[run["algo"]]
     hp = {k: schedule_of(v) for k, v in run["hyperparams"].items() if k not in ("n_timesteps", "n_envs", "env_wrapper")}
     policy = hp.pop("policy", next(iter(cls.policy_aliases)))
     if run.get("trained_agent"):
@@ -494,19 +520,8 @@ def _train(
             f"(TensorBoard: {run['tensorboard_dir']})",
             file=sys.stderr,
         )
-    try:
-        backend = run.get("backend", "mpe2")  # runs written before the batched backend used mpe2
-        env_options = dict(backend=backend, env_wrapper=hp.get("env_wrapper"), **run["env_kwargs"])
-        vec_env_cls = SubprocVecEnv if run.get("vec_env") == "subproc" else DummyVecEnv
-        env = make_vec_env(
-            task, n_envs=n_envs, seed=None if found else run["seed"], vec_env_cls=vec_env_cls, **env_options
-        )
-        envs.append(env)
-        eval_env = make_vec_env(task, n_envs=run["eval_episodes"], **env_options) if run["eval_freq"] > 0 else None
-        if eval_env is not None:
-            envs.append(eval_env)
-    except (ValueError, TypeError) as err:
-        raise UserError(str(err)) from None
+    env, eval_env = build_envs(run, None if found else run["seed"], envs)
+    backend = run.get("backend", "mpe2")  # as build_envs reads it
 
     state = None
     if found:
@@ -668,18 +683,5 @@ def _train(
     return 0
 
 
-def run_command(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
-    """Train, or with ``-optimize`` tune; a user's mistake is one message and exit code 2."""
-    try:
-        if args.optimize_hyperparameters:
-            from sb3_marl.zoo.optimize import optimize
-
-            return optimize(args, argv)
-        return train(args, parser, argv)
-    except (UserError, ConfigError, ckpt.CheckpointWriteError, OutputFolderRemovedError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the command is the package's; importing cli here would close a circle
+    sys.exit("the zoo's command is python -m sb3_marl.zoo (this module holds its training)")
