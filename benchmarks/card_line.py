@@ -17,7 +17,6 @@ Results: ``benchmarks/results/card_line.json`` (or ``--results``), each section 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -26,7 +25,7 @@ import time
 from typing import Any
 
 import numpy as np
-from machine_info import code_commit, machine
+from machine_info import machine, save_section
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -38,18 +37,6 @@ CARD = {
         "from sb3_marl import MADDPG\nMADDPG('MlpPolicy', {task!r}, use_agent_models=True, seed=0).learn({steps})"
     ),
 }
-
-
-def save_section(name: str, data: Any, path: str) -> None:
-    results = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            results = json.load(f)
-    results[name] = {**data, "machine": machine(), "commit": code_commit()}
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, path)
 
 
 def bench_collect(args: argparse.Namespace) -> dict[str, Any]:
@@ -123,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine()}")
     result = bench_collect(args) if args.what == "collect" else bench_train(args)
     name = f"train_{args.algo}" + (f"_card_n_envs{args.card_n_envs}" if args.card_n_envs else "")
-    save_section(name if args.what == "train" else "collect", result, args.results)
+    save_section(name if args.what == "train" else "collect", result, args.results, per_section=True)
     return 0
 
 

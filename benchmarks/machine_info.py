@@ -65,3 +65,27 @@ def atomic_write_json(path: str, data: Any) -> None:
     with open(tmp, "w") as f:
         json.dump(data, f, indent=1)
     os.replace(tmp, path)
+
+
+def save_section(name: str, data: Any, path: str, per_section: bool = False) -> None:
+    """Write one section of a results file, keeping its others, with the machine and the commit it ran on.
+
+    :param name: the section's key
+    :param data: the section
+    :param path: the results file (its folder is made where missing)
+    :param per_section: the machine and the commit go into the section itself (``card_line.json``: each section its
+        own); otherwise the file's ``machine`` is the last section's and ``commits`` maps each section to its
+        commit (``throughput.json``)
+    """
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    results = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            results = json.load(f)
+    if per_section:
+        results[name] = {**data, "machine": machine(), "commit": code_commit()}
+    else:
+        results[name] = data
+        results["machine"] = machine()
+        results.setdefault("commits", {})[name] = code_commit()
+    atomic_write_json(path, results)

@@ -6,10 +6,11 @@
 1. ``env``: env steps/s of one mpe2 env (``make_vec_env(backend="mpe2")``: our adapter around the thesis task on
    mpe2, or around mpe2's own env for the originals) and of the batched simulator at 1, 16, 256 and 1024 copies,
    per thesis task and per mpe2 original, under random soft actions.
-2. ``run``: wall time of a whole training run with the thesis settings (``zoo_configs/<algo>.yml``) on
-   spread, evaluation included (50 deterministic episodes every 1000 env steps, as one batch; the agent-model step
-   compiled in runs of at least 300,000 env steps, as the zoo's), split into env,
-   inference, storage, updates and evaluation; and its peak memory (max RSS of the process running it). Each run
+2. ``run``: wall time of a whole zoo run on spread (``python -m sb3_marl.zoo --task spread --algo A -n N --seed 0``,
+   its settings resolved and its envs and model built by the zoo's own functions: the thesis settings of
+   ``zoo_configs/<algo>.yml``, evaluation included (50 deterministic episodes every 1000 env steps, as one batch),
+   the agent-model step compiled in runs of at least 300,000 env steps), split into env, inference, storage,
+   updates and evaluation; and its peak memory (max RSS of the process running it). Each run
    checkpoints every ``--checkpoint-freq`` env steps; rerunning the same command after an interruption continues
    it (the times add up over the segments, without the checkpoints' own writing and reading).
 3. ``updates``: ms per update round of all agents, naive (the per-agent networks of commit ``--naive-ref``,
@@ -61,8 +62,10 @@ import time
 from typing import Any
 
 import numpy as np
-from machine_info import code_commit, machine
+from machine_info import code_commit, machine, save_section
+from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from sb3_marl.common.callbacks import EnvStepEvalCallback
 from sb3_marl.envs import mpe2_task
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -119,21 +122,6 @@ def alternated_medians(
     return {key: 1000 * float(np.median(v)) for key, v in times.items()}
 
 
-def save_section(name: str, data: Any, path: str = RESULT_FILE) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    results = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            results = json.load(f)
-    results[name] = data
-    results["machine"] = machine()
-    results.setdefault("commits", {})[name] = code_commit()
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, path)
-
-
 # -- 1. env steps/s -------------------------------------------------------------------------------------------
 def env_rate(task: str, backend: str, n: int, seconds: float) -> float:
     from sb3_marl.envs import make_vec_env
@@ -174,27 +162,94 @@ def bench_env(args: argparse.Namespace) -> dict[str, Any]:
 
 # -- 2. a whole run, split ---------------------------------------------------------------------------------------
 class Timer:
-    """Accumulates the time spent in the wrapped callables."""
+    """Accumulates the time spent in named parts; a part called inside another counts in its own only."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
         self._active: list[str] = []
 
-    def wrap(self, name: str, fn: Any) -> Any:
-        def timed(*a: Any, **k: Any) -> Any:
-            outer = self._active[-1] if self._active else None
-            start = time.perf_counter()
-            self._active.append(name)
-            try:
-                return fn(*a, **k)
-            finally:
-                self._active.pop()
-                spent = time.perf_counter() - start
-                self.seconds[name] = self.seconds.get(name, 0.0) + spent
-                if outer is not None:  # report exclusive times: the outer part does not count this
-                    self.seconds[outer] = self.seconds.get(outer, 0.0) - spent
+    def call(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        """``fn(*args, **kwargs)``, its time added to part ``name``."""
+        outer = self._active[-1] if self._active else None
+        start = time.perf_counter()
+        self._active.append(name)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self._active.pop()
+            spent = time.perf_counter() - start
+            self.seconds[name] = self.seconds.get(name, 0.0) + spent
+            if outer is not None:  # report exclusive times: the outer part does not count this
+                self.seconds[outer] = self.seconds.get(outer, 0.0) - spent
 
-        return timed
+
+class TimedVecEnv(VecEnvWrapper):
+    """The training envs as the collection loop sees them: their steps timed (``env``)."""
+
+    def __init__(self, venv: Any, timer: Timer) -> None:
+        super().__init__(venv)
+        self.timer = timer
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        return self.timer.call("env", self.venv.step_wait)
+
+
+class TimedBuffer:
+    """The replay buffer as the collection loop sees it: its ``add`` timed (``storage``), the rest the buffer's."""
+
+    def __init__(self, buffer: Any, timer: Timer) -> None:
+        self.buffer = buffer
+        self.timer = timer
+
+    def add(self, *args: Any, **kwargs: Any) -> Any:
+        return self.timer.call("storage", self.buffer.add, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.buffer, name)
+
+
+def timed_algorithm(cls: type, timer: Timer) -> type:
+    """``cls`` reporting the parts of its training to ``timer``: the exploration steps (``inference``), the
+    training envs' steps (``env``), the replay buffer's ``add`` (``storage``) and the update rounds (``updates``).
+
+    A subclass, so that nothing is set on the model, its envs or its buffer: the collection loop gets timed views of
+    the envs and the buffer it is handed, and a checkpoint saves the model's own.
+    """
+    views: dict[int, tuple[Any, Any]] = {}  # one view per env or buffer (a VecEnvWrapper costs to make)
+
+    def view(obj: Any, make: Any) -> Any:
+        held = views.get(id(obj))
+        if held is None or held[0] is not obj:
+            held = views[id(obj)] = (obj, make(obj, timer))
+        return held[1]
+
+    class Timed(cls):  # type: ignore[misc, valid-type]
+        def _sample_action(self, *args: Any, **kwargs: Any) -> Any:
+            return timer.call("inference", super()._sample_action, *args, **kwargs)
+
+        def collect_rollouts(self, env: Any, *args: Any, replay_buffer: Any, **kwargs: Any) -> Any:
+            timed_env, timed_buffer = view(env, TimedVecEnv), view(replay_buffer, TimedBuffer)
+            return super().collect_rollouts(timed_env, *args, replay_buffer=timed_buffer, **kwargs)
+
+        def train(self, *args: Any, **kwargs: Any) -> Any:
+            return timer.call("updates", super().train, *args, **kwargs)
+
+    Timed.__name__ = Timed.__qualname__ = cls.__name__  # the algorithm's name in its logs, as the zoo's
+    return Timed
+
+
+class TimedEvalCallback(EnvStepEvalCallback):
+    """The zoo's periodic evaluation, each evaluation timed (``evaluation``)."""
+
+    def __init__(self, timer: Timer, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.timer = timer
+
+    def evaluate(self) -> None:
+        self.timer.call("evaluation", super().evaluate)
 
 
 def thesis_settings(
@@ -213,6 +268,39 @@ def thesis_settings(
     return policy, yaml_envs if n_envs is None else n_envs, hp
 
 
+def zoo_run(
+    algo: str,
+    task: str,
+    steps: int,
+    n_envs: int | None,
+    agent_models: bool | None,
+    log_folder: str,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The settings the zoo gives ``python -m sb3_marl.zoo --algo ALGO --task TASK -n STEPS --seed 0`` (with
+    ``--n-envs`` and ``-params use_agent_models:...`` where given): the command line parsed, checked and resolved
+    by the zoo's own functions, so that the timed run is the zoo's (its YAML, its compile rule for long runs, its
+    evaluation every 1,000 env steps on 50 episodes, its seeds). Nothing is written.
+
+    :param log_folder: the ``-f`` folder the zoo checks (it names the run's folder, which is not made)
+    :param overrides: hyperparameters given as ``-params`` items (for tests)
+    """
+    from sb3_marl.zoo import cli
+    from sb3_marl.zoo.train import resolve_run
+
+    argv = ["--algo", algo, "--task", task, "-n", str(steps), "--seed", "0", "-f", log_folder]
+    if n_envs is not None:
+        argv += ["--n-envs", str(n_envs)]
+    params = [] if agent_models is None else [f"use_agent_models:{agent_models}"]
+    params += [f"{key}:{value}" for key, value in (overrides or {}).items()]
+    if params:
+        argv += ["-params", *params]
+    parser = cli.build_parser()
+    args = parser.parse_args(argv)
+    cli.check_arguments(args, parser)
+    return resolve_run(args, parser)
+
+
 def one_run(
     algo: str,
     task: str,
@@ -225,7 +313,8 @@ def one_run(
     stop_after: int | None = None,
     overrides: dict[str, Any] | None = None,
 ) -> dict | None:
-    """A run with the zoo's thesis settings, timed by parts (called in a fresh process by :func:`bench_run`).
+    """A run of the zoo's (:func:`zoo_run`: its settings; its envs and model built by :mod:`sb3_marl.zoo.train`),
+    timed by parts (called in a fresh process by :func:`bench_run`).
 
     With ``run_dir`` and ``checkpoint_freq`` it writes a zoo checkpoint (:mod:`sb3_marl.zoo.checkpoint`: model,
     replay buffer, RNG and env states, the evaluation's state, and the times so far) every ``checkpoint_freq`` env
@@ -239,69 +328,56 @@ def one_run(
     """
     import torch as th
 
-    from sb3_marl.common.callbacks import EnvStepEvalCallback
     from sb3_marl.common.utils import keep_freed_memory
-    from sb3_marl.envs import make_vec_env
     from sb3_marl.zoo import checkpoint as ckpt
     from sb3_marl.zoo.config import ALGOS
-    from sb3_marl.zoo.train import COMPILE_MIN_TIMESTEPS
+    from sb3_marl.zoo.train import build_envs, build_model
 
     th.set_num_threads(threads)
     keep_freed_memory()
-    policy, n_envs, hp = thesis_settings(algo, task, n_envs, agent_models)
-    # as the zoo runs it: a long run compiles the agent-model step
-    hp["compile_agent_models"] = steps >= COMPILE_MIN_TIMESTEPS
-    hp.update(overrides or {})
-    cls = ALGOS[algo]
+    run = zoo_run(algo, task, steps, n_envs, agent_models, run_dir or tempfile.gettempdir(), overrides)
+    timer = Timer()
+    cls = timed_algorithm(ALGOS[run["algo"]], timer)
     load_start = time.perf_counter()
     found = ckpt.latest_checkpoint(run_dir) if run_dir and checkpoint_freq > 0 else None
-    env = make_vec_env(task, n_envs=n_envs, seed=None if found else 0)
-    eval_env = make_vec_env(task, n_envs=50)
-    callback = EnvStepEvalCallback(eval_env, eval_freq=1000, seed=10_000)
+    envs: list[Any] = []
+    env, eval_env = build_envs(run, None if found else run["seed"], envs)
+    callback = TimedEvalCallback(timer, eval_env, run["eval_freq"], seed=run["seed"] + 10_000)
     times = {"wall_s": 0.0, "split_s": {}, "checkpoint_s": 0.0, "segments": 0, "peak_rss_mb": 0.0}
     if found:
-        model, state = ckpt.load_checkpoint(cls, run_dir, *found, env, "cpu")
+        model, state = ckpt.load_checkpoint(cls, run_dir, *found, env, run["device"])
         callback.set_state(state["eval"])
         times = state["times"]
         times["checkpoint_s"] += time.perf_counter() - load_start
     else:
-        model = cls(policy, env, seed=0, device="cpu", **hp)
+        model = build_model(run, env, verbose=0, cls=cls)
     times["segments"] += 1
-    timer = Timer()
     timer.seconds = dict(times["split_s"])
-    # timed wrappers as instance attributes; the model and its buffer are saved without them
-    timed = [
-        (env, "step_wait", "env"),
-        (model.policy, "explore", "inference"),
-        (model.replay_buffer, "add", "storage"),
-        (model, "train", "updates"),
-        (callback, "evaluate", "evaluation"),
-    ]
-    for obj, method, part in timed:
-        setattr(obj, method, timer.wrap(part, getattr(obj, method)))
     # chunks of PROGRESS_STEPS for a progress line; they end at the same env steps in a resumed run
     chunk = min(PROGRESS_STEPS, checkpoint_freq) if checkpoint_freq > 0 else PROGRESS_STEPS
-    while model.num_timesteps < steps:
-        target = min(steps, (model.num_timesteps // chunk + 1) * chunk)
-        before = model.num_timesteps
-        start = time.perf_counter()
-        model.learn(target - model.num_timesteps, callback=callback, reset_num_timesteps=False)
-        times["wall_s"] += time.perf_counter() - start
-        times["split_s"] = dict(timer.seconds)
-        times["peak_rss_mb"] = max(times["peak_rss_mb"], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-        progress = f"[{algo} {task}] {model.num_timesteps:,} env steps, {times['wall_s']:.0f} s"
-        print(progress, file=sys.stderr, flush=True)
-        crossed = checkpoint_freq > 0 and model.num_timesteps // checkpoint_freq > before // checkpoint_freq
-        if crossed and run_dir and model.num_timesteps < steps:
+    try:
+        while model.num_timesteps < steps:
+            target = min(steps, (model.num_timesteps // chunk + 1) * chunk)
+            before = model.num_timesteps
             start = time.perf_counter()
-            wrappers = [(obj, method, obj.__dict__.pop(method)) for obj, method, _ in timed]
-            os.makedirs(run_dir, exist_ok=True)
-            ckpt.save_checkpoint(model, run_dir, {"eval": callback.get_state(), "times": times})
-            for obj, method, wrapper in wrappers:
-                setattr(obj, method, wrapper)
-            times["checkpoint_s"] += time.perf_counter() - start
-            if stop_after is not None and model.num_timesteps >= stop_after:
-                return None
+            model.learn(target - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+            times["wall_s"] += time.perf_counter() - start
+            times["split_s"] = dict(timer.seconds)
+            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            times["peak_rss_mb"] = max(times["peak_rss_mb"], rss)
+            progress = f"[{algo} {task}] {model.num_timesteps:,} env steps, {times['wall_s']:.0f} s"
+            print(progress, file=sys.stderr, flush=True)
+            crossed = checkpoint_freq > 0 and model.num_timesteps // checkpoint_freq > before // checkpoint_freq
+            if crossed and run_dir and model.num_timesteps < steps:
+                start = time.perf_counter()
+                os.makedirs(run_dir, exist_ok=True)
+                ckpt.save_checkpoint(model, run_dir, {"eval": callback.get_state(), "times": times})
+                times["checkpoint_s"] += time.perf_counter() - start
+                if stop_after is not None and model.num_timesteps >= stop_after:
+                    return None
+    finally:
+        for vec_env in envs:
+            vec_env.close()
     wall = times["wall_s"]
     split = {k: round(v, 2) for k, v in timer.seconds.items()}
     split["other"] = round(wall - sum(timer.seconds.values()), 2)
@@ -309,7 +385,7 @@ def one_run(
         "algo": algo,
         "task": task,
         "steps": steps,
-        "n_envs": n_envs,
+        "n_envs": int(run["hyperparams"].get("n_envs", 1)),
         "agent_models": bool(model.use_agent_models),
         "compiled_agent_models": bool(model.compile_agent_models and model._compile_fallback is None),
         "threads": threads,

@@ -33,7 +33,8 @@ def test_timed_run_resumes_to_the_straight_run(tmp_path, algo):
     assert resumed["final_success"] == straight["final_success"]
     assert resumed["wall_s"] > 0 and resumed["checkpoint_s"] > 0 and straight["checkpoint_s"] == 0
     # every part of the split was timed in both segments' sum
-    assert set(resumed["split_s"]) == set(straight["split_s"]) >= {"env", "inference", "storage", "evaluation"}
+    parts = {"env", "inference", "storage", "updates", "evaluation", "other"}
+    assert set(resumed["split_s"]) == set(straight["split_s"]) == parts
 
 
 @pytest.mark.slow
