@@ -365,6 +365,30 @@ def collect_loop() -> list[str]:
     ]
 
 
+def subproc_env() -> list[str]:
+    data = load("subproc_env.json")
+    pairs: dict[tuple[int, bool], dict[str, float]] = {}
+    for r in data["rows"]:
+        pairs.setdefault((r["n_envs"], r["updates"]), {})[r["vec_env"]] = r["env_steps_per_s"]
+    records = [
+        {
+            "n_envs": n,
+            "updates": "the thesis's rate" if updates else "none",
+            **rates,
+            "ratio": rates["subproc"] / rates["dummy"],
+        }
+        for (n, updates), rates in sorted(pairs.items())
+    ]
+    columns: list[Column] = [
+        ("env copies", "n_envs", "d"),
+        ("updates", "updates", None),
+        ("dummy: env steps/s", "dummy", ",.0f"),
+        ("subproc: env steps/s", "subproc", ",.0f"),
+        ("subproc / dummy", lambda r: f"{r['ratio']:.1f}x", ""),
+    ]
+    return [*command("python benchmarks/subproc_env.py"), *grid(records, columns, data["commit"], data["machine"])]
+
+
 # -- whole runs ----------------------------------------------------------------------------------------------------
 def whole_runs() -> list[str]:
     records = []
@@ -553,6 +577,7 @@ TABLES: dict[str, Callable[[], list[str]]] = {
     "card-line": card_line,
     "env": env_throughput,
     "collect": collect_loop,
+    "subproc": subproc_env,
     "whole-runs": whole_runs,
     "memory": replay_memory,
     "checkpoint-size": checkpoint_size,
