@@ -255,3 +255,7 @@ def test_the_report_treats_a_selection_as_an_arm_with_its_welch_test(tmp_path):
     want = ttest_ind(finals[("tasks",)], finals[None], equal_var=False).pvalue
     assert rows["maddpg (code: tasks)"]["p_final_success_vs_maddpg"] == pytest.approx(want)
     assert rows["maddpg (code: tasks)"]["final_success"] == pytest.approx(0.02)
+    report.write_tables(list(rows.values()), str(tmp_path))
+    text = (tmp_path / "report.md").read_text()
+    assert "last-10 success is the mean success rate of each run's last 10 evaluations" in text
+    assert "| maddpg (code: tasks) | 3 |" in text and f"| {want:.3g} |" in text  # p against maddpg, on its row

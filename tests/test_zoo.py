@@ -564,6 +564,7 @@ def test_env_wrapper_from_yaml_frame_stacks_on_the_mpe2_backend_and_resumes(tmp_
     assert zoo(tmp_path, "--resume", str(run_dir)) == 0
     err = capsys.readouterr().err
     assert "the checkpoint at 300 env steps holds no env states" in err and "starts new episodes" in err
+    assert "get_state() and set_state(state) methods" in err  # how an own env makes the resume exact
     assert np.load(run_dir / "evaluations.npz")["timesteps"].tolist() == [300, 600]
     assert enjoy.main(["--folder", str(run_dir), "-n", "1"]) == 0
 
