@@ -493,6 +493,10 @@ def short_verdict(agreement: str) -> str:
     return f"{kind}: {first}" if first else kind
 
 
+def seeds_word(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
 def finals_text(runs: list[thesis_tables.Run]) -> str:
     """``mean (seed, seed, ...)`` of the runs' final success."""
     finals = [r.final_success for r in runs]
@@ -617,8 +621,8 @@ def code_blocks() -> dict[str, str]:
             [
                 task,
                 f"{words}; {pvalues}",
-                f"{r_mad['final_success']:.2f} ({len(mad)} seeds)" if mad else "-",
-                f"{r_rec['final_success']:.2f} ({len(rec)} seeds)" if rec else "not run",
+                f"{r_mad['final_success']:.2f} ({seeds_word(len(mad))})" if mad else "-",
+                f"{r_rec['final_success']:.2f} ({seeds_word(len(rec))})" if rec else "not run",
                 thesis_tables.fmt_p(r_rec.get("p_final_success_vs_maddpg", float("nan"))),
                 thesis_tables.fmt_p(r_rec.get("p_final_return_vs_maddpg", float("nan"))),
                 agreement if len(rec) >= 3 else f"{len(rec)} of 3 Rec-MADDPG seeds finished",

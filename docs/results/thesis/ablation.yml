@@ -5,3 +5,6 @@ zoo_args: [--eval-episodes, "50"]
 groups:
   - {tasks: [reference], algos: [maddpg], seeds: [0, 1, 2], other_act_tau: [5], skip_no_noise: true,
      thesis_code_compat: [[tasks], [noise], [algorithm], [noise, algorithm]]}
+  # the group that takes MADDPG to ~0% on reference, on spread too
+  - {tasks: [spread], algos: [maddpg], seeds: [0, 1, 2], other_act_tau: [5], skip_no_noise: true,
+     thesis_code_compat: [[noise]]}
