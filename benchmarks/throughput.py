@@ -67,6 +67,7 @@ from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from sb3_marl.common.callbacks import EnvStepEvalCallback
 from sb3_marl.envs import mpe2_task
+from sb3_marl.maddpg.agent_model_steps import worth_compiling
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -521,7 +522,7 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
 
     from sb3_marl import RecMADDPG
     from sb3_marl.common.utils import keep_freed_memory
-    from sb3_marl.rec_maddpg.policies import StackedRecurrent
+    from sb3_marl.rec_maddpg.recurrent import StackedRecurrent
 
     th.set_num_threads(args.threads)
     keep_freed_memory()
@@ -856,7 +857,7 @@ def bench_threads(args: argparse.Namespace) -> dict[str, Any]:
         cls = ALGOS[algo]
         for task in args.tasks.split(","):
             policy, n_envs, hp = thesis_settings(algo, task, agent_models=True)
-            hp["compile_agent_models"] = True  # as the zoo runs 1.5M steps
+            hp["compile_agent_models"] = worth_compiling(1_500_000)  # as the zoo runs the thesis's 1.5M steps
             th.set_num_threads(1)
             model = cls(policy, task, n_envs=n_envs, seed=0, device=args.device, **hp)
             model.learn(model.learning_starts + chunk)

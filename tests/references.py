@@ -10,7 +10,7 @@ from torch import nn
 
 from sb3_marl.common.simplex import SegmentedSimplex
 from sb3_marl.common.stacked import StackedMLP
-from sb3_marl.rec_maddpg.policies import RecurrentNet, StackedRecurrent
+from sb3_marl.rec_maddpg.recurrent import RecurrentNet, StackedRecurrent
 
 
 def lstm_cell_reference(gates: th.Tensor, c: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -13,7 +13,7 @@ import pytest
 import torch as th
 
 from sb3_marl import MADDPG, RecMADDPG
-from sb3_marl.rec_maddpg.policies import StackedRecurrent
+from sb3_marl.rec_maddpg.recurrent import StackedRecurrent
 from sb3_marl.zoo import checkpoint as ckpt
 
 pytestmark = pytest.mark.skipif(not th.cuda.is_available(), reason="no CUDA device on this machine")

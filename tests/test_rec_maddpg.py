@@ -12,7 +12,7 @@ from sb3_marl.common.buffers import MultiAgentReplayBuffer
 from sb3_marl.common.observation_model import OtherAgentsObservationModel
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
 from sb3_marl.rec_maddpg import MlpLstmPolicy, RecurrentCritic
-from sb3_marl.rec_maddpg.policies import lstm_cell
+from sb3_marl.rec_maddpg.lstm import lstm_cell
 
 SMALL = dict(batch_size=8, learning_starts=100, buffer_size=200, model_batch_size=16, model_gradient_steps=2)
 
@@ -343,7 +343,7 @@ def test_one_sigmoid_lstm_cell_equals_its_reference_and_torch():
 
 
 def test_cudnn_lstm_precision_is_float32_inside_the_critics_pass_and_restored_after():
-    from sb3_marl.rec_maddpg.policies import _float32_cudnn_rnn
+    from sb3_marl.rec_maddpg.lstm import _float32_cudnn_rnn
 
     rnn = th.backends.cudnn.rnn
     before = rnn.fp32_precision

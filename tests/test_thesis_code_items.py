@@ -15,7 +15,7 @@ from sb3_marl.common.observation_model import ActionSimplices, WholeActionSimple
 from sb3_marl.common.thesis_code_items import GROUPS, ITEMS, REC_ITEMS, algorithm_items, select_items
 from sb3_marl.envs import MultiAgentEnv, make_parallel_env
 from sb3_marl.maddpg.semantics import ThesisSemantics
-from sb3_marl.rec_maddpg.policies import RecurrentCritic, RecurrentCritics
+from sb3_marl.rec_maddpg.recurrent import RecurrentCritic, RecurrentCritics
 from sb3_marl.rec_maddpg.semantics import RecThesisSemantics
 
 LENGTHS = [25, 4, 10, 7, 5, 25]

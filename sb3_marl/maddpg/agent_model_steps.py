@@ -77,6 +77,16 @@ def closed_form_model_step(
     return losses, logits, models.relu_grads(inputs, grad)
 
 
+#: runs of at least this many env steps compile the agent-model rounds by default in the zoo: a long run pays the
+#: compilation (seconds, once per process) back many times, a short one would not
+COMPILE_MIN_TIMESTEPS = 300_000
+
+
+def worth_compiling(total_timesteps: int) -> bool:
+    """The zoo's rule for ``compile_agent_models`` where the hyperparameters do not say."""
+    return int(total_timesteps) >= COMPILE_MIN_TIMESTEPS
+
+
 #: agent-model steps per compiled graph: the steps of a graph share its fixed costs (call, guards, no optimizer
 #: Python), and a longer graph compiles for longer (the choice measured: docs/benchmarks.md)
 MODEL_STEPS_PER_GRAPH = 5
@@ -163,6 +173,7 @@ def adam_options_unsupported(optimizer: th.optim.Optimizer) -> str | None:
 
 
 __all__ = [
+    "COMPILE_MIN_TIMESTEPS",
     "MODEL_STEPS_PER_GRAPH",
     "adam_options_unsupported",
     "adam_step_",
@@ -170,4 +181,5 @@ __all__ = [
     "closed_form_model_step",
     "closed_form_model_steps",
     "compiled_model_steps",
+    "worth_compiling",
 ]

@@ -19,7 +19,7 @@ import torch as th
 from sb3_marl.common.buffers import MultiAgentReplayBuffer, MultiAgentSamples
 from sb3_marl.common.thesis_code_items import algorithm_items
 from sb3_marl.maddpg.semantics import ThesisSemantics
-from sb3_marl.rec_maddpg.policies import RecurrentCritics
+from sb3_marl.rec_maddpg.recurrent import RecurrentCritics
 
 
 class RecThesisSemantics(ThesisSemantics):

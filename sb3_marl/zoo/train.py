@@ -46,6 +46,7 @@ from sb3_marl.envs import (
     unknown_task_message,
 )
 from sb3_marl.envs.batched import BatchedParticleVecEnv
+from sb3_marl.maddpg.agent_model_steps import worth_compiling
 from sb3_marl.zoo import checkpoint as ckpt
 from sb3_marl.zoo.common import (
     RUN_FILE,
@@ -72,8 +73,6 @@ from sb3_marl.zoo.console import ConsoleProgress, EnvStepTableOutput
 from sb3_marl.zoo.params import RUN_KEYS, SCHEDULE_KEYS, is_schedule_string
 from sb3_marl.zoo.run_lock import RunFolderInUse, RunLock
 
-#: runs of at least this many env steps compile the agent-model step unless their hyperparameters say otherwise
-COMPILE_MIN_TIMESTEPS = 300_000
 #: the errors a command answers with their message alone and exit code 2 (:func:`sb3_marl.zoo.cli.run_command`)
 USER_ERRORS = (UserError, ConfigError, ckpt.CheckpointWriteError, OutputFolderRemovedError)
 
@@ -201,10 +200,7 @@ def resolve_hyperparams(args: argparse.Namespace) -> tuple[str, dict[str, Any], 
         hyperparams["n_envs"] = args.n_envs
     if args.n_timesteps is not None:
         hyperparams["n_timesteps"] = args.n_timesteps
-    # a long run pays the agent-model step's compilation (seconds) back many times; a short one would not
-    hyperparams.setdefault(
-        "compile_agent_models", int(hyperparams.get("n_timesteps", 1_500_000)) >= COMPILE_MIN_TIMESTEPS
-    )
+    hyperparams.setdefault("compile_agent_models", worth_compiling(hyperparams.get("n_timesteps", 1_500_000)))
     try:  # a wrong item name: one message with the accepted ones, before anything is written
         ALGOS[algo].make_semantics(hyperparams.get("thesis_code_compat", False))
     except ValueError as err:
