@@ -44,4 +44,4 @@ def recurrent_states(net: RecurrentNet, x: th.Tensor) -> tuple[th.Tensor, th.Ten
 
 def sample_model_batch(model) -> object:
     """One agent-model batch of ``model`` as its semantics draw it (Algorithm 4)."""
-    return model.semantics.sample_model_batch(model.replay_buffer, model.model_batch_size, model.model_window)
+    return model.semantics.sample_model_round(model.replay_buffer, 1, model.model_batch_size, model.model_window)

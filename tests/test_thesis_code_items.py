@@ -40,12 +40,7 @@ def choices(semantics: ThesisSemantics) -> dict[str, object]:
     out: dict[str, object] = {
         "actor_first": semantics.update_order(),
         "episode_sampling": semantics.sample_transitions(coded_buffer(LENGTHS), 500).obs[0][:, 0].numpy(),
-        "model_window_episodes": (
-            semantics.sample_model_round(coded_buffer(LENGTHS), 3, 200, 3).obs[0][:, 0].numpy(),
-            np.concatenate(
-                [b.obs[0][:, 0].numpy() for b in semantics.sample_model_batches(coded_buffer(LENGTHS), 3, 200, 3)]
-            ),
-        ),
+        "model_window_episodes": semantics.sample_model_round(coded_buffer(LENGTHS), 3, 200, 3).obs[0][:, 0].numpy(),
         "model_temperature_one": semantics.model_temperature(0.5),
         "model_loss_mean": semantics.model_loss_scale(spec, 1),
         "first_model_only": tuple(semantics.model_pairs(3)),

@@ -30,6 +30,21 @@ reference:
 spread:
   <<: *thesis
 
+# Mixed and competitive mpe2 tasks (the thesis's future work): each agent learns from its own reward (general-sum),
+# the reports give each team's return. The thesis's settings, with agent models as for the thesis tasks; mpe2 1.1
+# names simple_tag "_v3", 1.2 "_v4" (both keys: the installed one is used).
+simple_adversary_v3:
+  <<: *thesis
+
+simple_tag_v3:
+  <<: *thesis
+
+simple_tag_v4:
+  <<: *thesis
+
+simple_push_v3:
+  <<: *thesis
+
 # Any other task (e.g. the mpe2 originals): Lowe's MADDPG, no agent models.
 default:
   <<: *thesis

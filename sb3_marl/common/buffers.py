@@ -441,22 +441,26 @@ class MultiAgentReplayBuffer(BaseBuffer):
         stored = np.flatnonzero(self.lengths > 0)
         if len(stored) == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        return self._one_step_of_each(stored[self.rng.integers(0, len(stored), size=batch_size)])
+        return self.transitions(*self._one_step_of_each(stored[self.rng.integers(0, len(stored), size=batch_size)]))
 
-    def sample_recent_episode_steps(self, batch_size: int, window: int) -> MultiAgentSamples:
-        """The thesis code's agent-model batch: an episode of the last ``window`` episode rows uniformly, then its
-        step ``randint(T) % length``."""
+    def sample_recent_episode_steps(self, batch_size: int, window: int, n_batches: int = 1) -> MultiAgentSamples:
+        """The thesis code's agent-model batches: an episode of the last ``window`` episode rows uniformly, then its
+        step ``randint(T) % length``; ``n_batches`` successive batches of ``batch_size / n_batches`` drawn one after
+        the other (the code's draws: episodes, then steps, batch by batch), in one batch."""
         # rows in allocation order, newest first: the running episodes' rows, then the finished ones before them
         back = (self.pos - 1 - np.arange(min(int(window), self.n_episodes))) % self.n_episodes
         recent = back[self.lengths[back] > 0]
         if len(recent) == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        return self._one_step_of_each(recent[self.rng.integers(0, len(recent), size=batch_size)])
+        size = batch_size // n_batches  # batch by batch: its rows, its steps, then its views (fresh noise draws)
+        batches = []
+        for _ in range(n_batches):
+            batches.append(self.transitions(*self._one_step_of_each(recent[self.rng.integers(0, len(recent), size)])))
+        return join_batches(batches)
 
-    def _one_step_of_each(self, rows: np.ndarray) -> MultiAgentSamples:
-        """The thesis code's step of each drawn episode, ``randint(max_episode_steps) % length``, as transitions."""
-        steps = self.rng.integers(0, self.max_episode_steps, size=len(rows)) % self.lengths[rows]
-        return self.transitions(rows, steps)
+    def _one_step_of_each(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The thesis code's step of each drawn episode, ``randint(max_episode_steps) % length``: ``(rows, steps)``."""
+        return rows, self.rng.integers(0, self.max_episode_steps, size=len(rows)) % self.lengths[rows]
 
     def recent_coords(self, batch_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
         """(row, step) of transitions drawn uniformly from the most recent ``window`` stored ones."""
@@ -481,6 +485,16 @@ class MultiAgentReplayBuffer(BaseBuffer):
     def sample_recent_batches(self, n_batches: int, batch_size: int, window: int) -> list[MultiAgentSamples]:
         """:meth:`sample_recent_round` cut into its ``n_batches`` batches."""
         return split_batches(self.sample_recent_round(n_batches, batch_size, window), n_batches)
+
+    def sample_recent_episodes(self, batch_size: int, window: int) -> MultiAgentSamples:
+        """Whole episodes uniformly from those the most recent ``window`` stored transitions belong to (recurrent
+        agent models: Algorithm 4's window, episode by episode), each agent's view, padded to the longest."""
+        reach = min(int(window), self.recent_window, self.n_added)
+        if reach == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        rows = np.unique(self._recent[(self._recent_pos - np.arange(1, reach + 1)) % self.recent_window, 0])
+        rows = rows[self.lengths[rows] > 0]
+        return self.episodes(rows[self.rng.integers(0, len(rows), size=batch_size)])
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         if self.device.type == "cuda":  # through pinned memory, without blocking the host

@@ -144,6 +144,8 @@ class EnvStepEvalCallback(BaseCallback):
         self.evaluations_results: list[np.ndarray] = []
         self.evaluations_length: list[np.ndarray] = []
         self.evaluations_successes: list[np.ndarray] = []
+        #: each episode's per-agent returns, kept in mixed and competitive tasks (``agent_results`` of the file)
+        self.evaluations_agent_results: list[np.ndarray] = []
         self.best_mean_reward = -np.inf
         self.last_mean_reward = -np.inf
         self.last_success_rate = float("nan")
@@ -164,8 +166,17 @@ class EnvStepEvalCallback(BaseCallback):
             "steps is not written there, and the run stops"
         )
 
+    #: what a checkpoint keeps of the evaluations
+    STATE_KEYS = (
+        "evaluations_timesteps",
+        "evaluations_results",
+        "evaluations_length",
+        "evaluations_successes",
+        "evaluations_agent_results",
+    )
+
     def get_state(self) -> dict[str, Any]:
-        keys = ("evaluations_timesteps", "evaluations_results", "evaluations_length", "evaluations_successes")
+        keys = self.STATE_KEYS
         state = {k: list(getattr(self, k)) for k in keys}
         state.update(
             best=self.best_mean_reward,
@@ -176,8 +187,8 @@ class EnvStepEvalCallback(BaseCallback):
         return state
 
     def set_state(self, state: dict[str, Any]) -> None:
-        for key in ("evaluations_timesteps", "evaluations_results", "evaluations_length", "evaluations_successes"):
-            setattr(self, key, list(state[key]))
+        for key in self.STATE_KEYS:
+            setattr(self, key, list(state.get(key, [])))  # checkpoints before agent_results have none
         self.best_mean_reward, self.last_mean_reward = state["best"], state["last"]
         self._evals_done, self.last_success_rate = state["evals_done"], state["last_success"]
 
@@ -195,20 +206,26 @@ class EnvStepEvalCallback(BaseCallback):
         self.evaluations_results.append(result["returns"])
         self.evaluations_length.append(result["lengths"])
         self.evaluations_successes.append(result["successes"])
+        teams = self.model.agent_spec.teams
+        if len(teams) > 1 and "agent_returns" in result:
+            self.evaluations_agent_results.append(result["agent_returns"])
         mean_reward = float(result["returns"].mean())
         self.last_mean_reward = mean_reward
         self.last_success_rate = float(result["successes"].mean())
         self._init_callback()  # where evaluate() is called before any learn()
         if self.log_path is not None:
+            arrays = dict(
+                timesteps=np.array(self.evaluations_timesteps),
+                results=np.array(self.evaluations_results),
+                ep_lengths=np.array(self.evaluations_length),
+                successes=np.array(self.evaluations_successes),
+            )
+            if self.evaluations_agent_results:  # (evaluations, episodes, agents) and each agent's team
+                arrays["agent_results"] = np.array(self.evaluations_agent_results)
+                arrays["agent_teams"] = np.array(self.model.agent_spec.team_of)
             write_in_folder(
                 self.log_path,
-                lambda: atomic_savez(
-                    os.path.join(self.log_path, "evaluations.npz"),
-                    timesteps=np.array(self.evaluations_timesteps),
-                    results=np.array(self.evaluations_results),
-                    ep_lengths=np.array(self.evaluations_length),
-                    successes=np.array(self.evaluations_successes),
-                ),
+                lambda: atomic_savez(os.path.join(self.log_path, "evaluations.npz"), **arrays),
                 self._removed(self.log_path),
             )
         self.logger.record("eval/mean_reward", mean_reward)
@@ -217,6 +234,11 @@ class EnvStepEvalCallback(BaseCallback):
         if "agent_returns" in result:
             for i, name in enumerate(self.model.agent_spec.names):
                 self.logger.record(f"eval/{name}/mean_reward", float(result["agent_returns"][:, i].mean()))
+            teams = self.model.agent_spec.teams
+            if len(teams) > 1:  # mixed and competitive tasks: each team's mean return
+                for team, members in teams.items():
+                    value = float(result["agent_returns"][:, list(members)].mean())
+                    self.logger.record(f"eval/team_{team}/mean_reward", value)
         self.logger.record("time/eval_seconds", time.time() - start, exclude="stdout")
         if self.verbose:
             print(

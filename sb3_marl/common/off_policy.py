@@ -428,6 +428,10 @@ class MultiAgentOffPolicyAlgorithm(OffPolicyAlgorithm):
             returns = np.stack(list(self._agent_ep_returns))
             for i, name in enumerate(self.agent_spec.names):
                 self.logger.record(f"rollout/{name}/ep_rew_mean", float(returns[:, i].mean()))
+            teams = self.agent_spec.teams
+            if len(teams) > 1:  # mixed and competitive tasks: each team's mean return (general-sum: not the agents')
+                for team, members in teams.items():
+                    self.logger.record(f"rollout/team_{team}/ep_rew_mean", float(returns[:, list(members)].mean()))
         super().dump_logs()
 
     def _log_time_statistics(self) -> dict[str, float]:

@@ -33,6 +33,9 @@ class AgentSpec:
     :param action_kinds: ``"simplex"``, ``"onehot"`` or ``"box"`` per agent
     :param action_low: per agent the lower bounds of a ``box`` agent (``None`` for the others)
     :param action_high: per agent the upper bounds of a ``box`` agent (``None`` for the others)
+    :param team_of: per agent its team in a mixed or competitive task (mpe2's adversaries and good agents; an own
+        task's ``agent_teams``); ``None``: one team, a cooperative task. Not part of equality: the same agents in
+        another grouping are the same agents
     """
 
     names: tuple[str, ...]
@@ -41,6 +44,7 @@ class AgentSpec:
     action_kinds: tuple[str, ...]
     action_low: tuple[tuple[float, ...] | None, ...] = field(default=())
     action_high: tuple[tuple[float, ...] | None, ...] = field(default=())
+    team_of: tuple[str, ...] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         n = len(self.names)
@@ -74,6 +78,16 @@ class AgentSpec:
     def _slices(dims: tuple[int, ...]) -> list[slice]:
         offsets = np.concatenate([[0], np.cumsum(dims)]).astype(int)
         return [slice(int(offsets[i]), int(offsets[i + 1])) for i in range(len(dims))]
+
+    @property
+    def teams(self) -> dict[str, tuple[int, ...]]:
+        """The agents (their indices) by team, in the order of the names; one team, ``all``, in a cooperative task."""
+        if self.team_of is None:
+            return {"all": tuple(range(self.n_agents))}
+        out: dict[str, list[int]] = {}
+        for i, team in enumerate(self.team_of):
+            out.setdefault(team, []).append(i)
+        return {team: tuple(members) for team, members in out.items()}
 
     def action_slices(self) -> list[slice]:
         """Slices of each agent's vector inside the flat joint action."""
@@ -118,6 +132,7 @@ class AgentSpec:
             "action_kinds": list(self.action_kinds),
             "action_low": [None if lo is None else list(lo) for lo in self.action_low],
             "action_high": [None if hi is None else list(hi) for hi in self.action_high],
+            "team_of": None if self.team_of is None else list(self.team_of),
         }
 
     @classmethod
@@ -133,6 +148,7 @@ class AgentSpec:
             action_high=tuple(
                 None if hi is None else tuple(hi) for hi in data.get("action_high", [None] * len(data["names"]))
             ),
+            team_of=None if data.get("team_of") is None else tuple(data["team_of"]),
         )
 
 
@@ -196,7 +212,23 @@ def agent_spec_from_parallel_env(env: Any) -> AgentSpec:
         kinds.append(kind)
         lows.append(low)
         highs.append(high)
-    return AgentSpec(tuple(names), tuple(obs_dims), tuple(splits), tuple(kinds), tuple(lows), tuple(highs))
+    return AgentSpec(
+        tuple(names), tuple(obs_dims), tuple(splits), tuple(kinds), tuple(lows), tuple(highs), _teams(env, world, names)
+    )
+
+
+def _teams(env: Any, world: Any, names: tuple[str, ...]) -> tuple[str, ...] | None:
+    """Each agent's team: an env's own ``agent_teams`` mapping (name -> team), else mpe2's ``adversary`` flags
+    (``adversary`` and ``agent``, where the world has both); None for a task of one team."""
+    mapping = getattr(getattr(env, "unwrapped", env), "agent_teams", None)
+    if isinstance(mapping, Mapping):
+        return tuple(str(mapping[name]) for name in names)
+    if world is None or [a.name for a in world.agents] != list(names):
+        return None
+    flags = [bool(getattr(a, "adversary", False)) for a in world.agents]
+    if not any(flags) or all(flags):
+        return None
+    return tuple("adversary" if flag else "agent" for flag in flags)
 
 
 def check_same_spec(a: AgentSpec, b: AgentSpec, what: str = "environment") -> None:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 
-from sb3_marl.common.buffers import MultiAgentSamples, batch_of
+from sb3_marl.common.buffers import MultiAgentSamples, batch_of, split_batches
 from sb3_marl.common.distributions import (
     argmax_agreement_split,
     categorical_entropy_split,
@@ -58,17 +58,16 @@ class AgentModels:
         """The agent models (i, j) that learn (the semantics' choice)."""
         return self.semantics.model_pairs(self.agent_spec.n_agents)
 
-    def _sample_model_batches(self) -> list[MultiAgentSamples]:
-        """The ``model_gradient_steps`` batches of a round, drawn before its first step."""
-        return self.semantics.sample_model_batches(
-            self.replay_buffer, self.model_gradient_steps, self.model_batch_size, self.model_window
-        )
-
     def _sample_model_round(self) -> MultiAgentSamples:
-        """:meth:`_sample_model_batches` as one batch (batch k: entries ``k * model_batch_size`` on)."""
+        """The ``model_gradient_steps`` batches of a round, drawn before its first step, as one batch (batch k:
+        entries ``k * model_batch_size`` on)."""
         return self.semantics.sample_model_round(
             self.replay_buffer, self.model_gradient_steps, self.model_batch_size, self.model_window
         )
+
+    def _sample_model_batches(self) -> list[MultiAgentSamples]:
+        """:meth:`_sample_model_round` cut into its batches (each with its own storage, as one draw's)."""
+        return split_batches(self._sample_model_round(), self.model_gradient_steps)
 
     @property
     def _model_temperature(self) -> float:
@@ -141,6 +140,11 @@ class AgentModels:
         why (once) and runs the best eager round."""
         policy = self.policy
         models = policy.agent_models
+        if policy.recurrent_agent_models:  # along episodes, through autograd (no closed form of the LSTM's)
+            self._model_round = self._recurrent_round
+            if getattr(self, "compile_agent_models", False):
+                self._run_eagerly("recurrent agent models train through autograd along episodes")
+            return
         closed_form = models is not None and policy.all_simplex and isinstance(models.activation, th.nn.ReLU)
         self._model_round = self._closed_form_round if closed_form else self._autograd_round
         if not (getattr(self, "compile_agent_models", False) and models is not None):
@@ -162,6 +166,36 @@ class AgentModels:
         """The round's steps through autograd and torch's Adam, one step at a time."""
         for batch in self._sample_model_batches():
             losses, logits = self._agent_model_losses(batch)
+            self.policy.model_optimizer.zero_grad()
+            (losses * trained).sum().backward()
+            self.policy.model_optimizer.step()
+        return batch, losses, logits
+
+    def _recurrent_agent_model_losses(self, batch: MultiAgentSamples) -> tuple[th.Tensor, th.Tensor]:
+        """Recurrent agent models (Rec-MADDPG's ``recurrent_agent_models``): :func:`agent_model_loss` at every step of
+        whole episodes, each model reading i's view of ``o_j`` along the episode from its learned initial state;
+        averaged over the valid steps, scaled as the semantics say.
+
+        :return: the losses ``(pairs,)`` and the logits ``(pairs, B, L, act_max)``
+        """
+        policy, spec = self.policy, self.agent_spec
+        logits = policy.agent_models.sequence(policy.model_obs(batch.obs))  # (pairs, B, L, act_max), with gradient
+        valid = batch.mask[..., 0]  # (B, L)
+        losses = []
+        for k, (i, j) in enumerate(policy.model_pairs):
+            split, dims = spec.action_splits[j], spec.action_dims[j]
+            z, a_obs = logits[k, ..., :dims], batch.actions[i][..., policy.act_slices[j]]
+            # eq 2.27 per step (the mean of agent_model_loss over one step is that step's term), then over valid steps
+            log_mu_hat = relaxed_log_prob_split(z, a_obs, split, temperature=self._model_temperature)
+            per_step = -(log_mu_hat + self.model_entropy_coef * categorical_entropy_split(z, split))
+            losses.append((per_step * valid).sum() / valid.sum().clamp_min(1.0) * self._model_loss_scale(j))
+        return th.stack(losses), logits
+
+    def _recurrent_round(self, trained: th.Tensor, scales: th.Tensor) -> RoundResult:
+        """The round's steps for recurrent agent models: whole recent episodes, autograd and torch's Adam."""
+        for _ in range(self.model_gradient_steps):
+            batch = self.replay_buffer.sample_recent_episodes(self.model_batch_size, self.model_window)
+            losses, logits = self._recurrent_agent_model_losses(batch)
             self.policy.model_optimizer.zero_grad()
             (losses * trained).sum().backward()
             self.policy.model_optimizer.step()
@@ -256,7 +290,7 @@ class AgentModels:
                 name_i, name_j = spec.names[i], spec.names[j]
                 stats[f"{name_i}/model_{name_j}/loss"] = losses[k].item()
                 # recurrent actors: the true policy needs j's history, which a transition batch lacks
-                if spec.action_kinds[j] != BOX and not policy.recurrent_actor:
+                if spec.action_kinds[j] != BOX and not (policy.recurrent_actor or policy.recurrent_agent_models):
                     split, dim = spec.action_splits[j], spec.action_dims[j]
                     true_logits = policy.actors[j](batch.obs[j][:, policy.obs_slices[j]])
                     stats[f"{name_i}/model_{name_j}/kl"] = (

@@ -55,7 +55,9 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
     :param gumbel_temperature: temperature of the exploration samples
     :param actor_logit_reg: weight of ``mean(logits^2)`` in the actor loss
     :param max_grad_norm: gradient-norm clip of each network
-    :param critic_inputs: ``"joint"`` (MADDPG) or ``"local"`` (independent DDPG, the thesis's baseline)
+    :param critic_inputs: ``"joint"`` (MADDPG), ``"observations"`` (every agent's observation and its own action: no
+        other agent's action observed; without agent models and action noise, which need observed actions) or
+        ``"local"`` (independent DDPG, the thesis's baseline)
     :param other_obs_sigma: std of the Gaussian on the other agents' observations (thesis §3.1)
     :param other_act_tau: Gumbel-Softmax temperature on the other agents' actions (``None``: exact)
     :param use_agent_models: learn models of the other agents' policies and use them in the targets (eq 2.28)
@@ -145,6 +147,17 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         validate_noise(other_obs_sigma, other_act_tau)
         if critic_inputs not in CRITIC_INPUTS:
             raise ValueError(f"critic_inputs must be one of {CRITIC_INPUTS}, got {critic_inputs!r}")
+        if critic_inputs == "observations" and use_agent_models:
+            raise ValueError(
+                "critic_inputs='observations' observes no other agent's action, so there is nothing for the agent "
+                "models to learn from (they fit the observed actions, eq 2.27): set use_agent_models=False (the critic "
+                "targets then take the others' target actors on i's view of their observations)"
+            )
+        if critic_inputs == "observations" and other_act_tau is not None:
+            raise ValueError(
+                f"other_act_tau={other_act_tau!r} puts noise on the other agents' observed actions, which "
+                "critic_inputs='observations' does not observe: leave it None"
+            )
         if learning_starts is None:
             learning_starts = self.default_learning_starts(positive_int("batch_size", batch_size))
         positive_int("model_gradient_steps", model_gradient_steps, minimum=0)
@@ -304,7 +317,7 @@ class MADDPG(AgentModels, MultiAgentOffPolicyAlgorithm):
         policy = self.policy
         if self.use_agent_models and policy.agent_models is not None:
             own = policy.target_actor_logits(batch.obs, batch.next_obs)  # mu'_i(o'_i)
-            modelled = policy.agent_models(policy.model_obs(batch.next_obs))  # i's model of j on i's view of o'_j
+            modelled = policy.model_next_logits(batch.obs, batch.next_obs)  # i's model of j on i's view of o'_j
             return policy.joint_actions(policy.view_logits(own, modelled))
         if self.observation_model.obs_noise:  # mu'_j on agent i's view of o'_j, for every (j, i)
             return policy.joint_actions(policy.target_actor_logits(batch.obs, batch.next_obs, every_view=True))

@@ -23,7 +23,10 @@ from sb3_marl.common.simplex import SegmentedSimplex
 from sb3_marl.common.stacked import StackedMember, StackedMLP
 from sb3_marl.envs.agents import BOX, AgentSpec
 
-CRITIC_INPUTS = ("joint", "local")
+#: what each agent's critic reads: ``joint`` (MADDPG: every agent's observation and action, the others' through
+#: the observation model), ``observations`` (every agent's observation, only its own action: no other agent's action
+#: is observed, the thesis's future work) or ``local`` (its own observation and action: independent DDPG)
+CRITIC_INPUTS = ("joint", "observations", "local")
 
 
 def _slice_index(slices: list[slice], width: int, pad: int) -> th.Tensor:
@@ -63,7 +66,8 @@ class MADDPGPolicy(BasePolicy):
     :param critic_lr: critic learning rate
     :param model_lr: agent-model learning rate
     :param net_arch: hidden layers of actors, critics and agent models (thesis: 64, 64)
-    :param critic_inputs: ``"joint"`` (MADDPG: all observations and actions) or ``"local"`` (independent DDPG)
+    :param critic_inputs: ``"joint"`` (MADDPG: all observations and actions), ``"observations"`` (all observations,
+        the agent's own action only) or ``"local"`` (independent DDPG)
     :param use_agent_models: keep a model of every other agent's policy, for every agent
     :param gumbel_temperature: temperature of the exploration samples
     :param box_noise_std: Gaussian exploration std of Box agents, as a fraction of the half range
@@ -72,6 +76,8 @@ class MADDPGPolicy(BasePolicy):
 
     #: whether the actors act on their history (Rec-MADDPG's ``recurrent_actor``); MLP actors here
     recurrent_actor: bool = False
+    #: whether the agent models read the modelled agent's history (Rec-MADDPG's ``recurrent_agent_models``)
+    recurrent_agent_models: bool = False
 
     def __init__(
         self,
@@ -125,14 +131,24 @@ class MADDPGPolicy(BasePolicy):
     # -- construction ----------------------------------------------------------------------------------
     def critic_input_dim(self, i: int) -> int:
         spec = self.agent_spec
-        if self.critic_inputs == "local":
-            return spec.obs_dims[i] + spec.action_dims[i]
-        return spec.joint_obs_dim + spec.joint_action_dim
+        obs = spec.obs_dims[i] if self.critic_inputs == "local" else spec.joint_obs_dim
+        actions = spec.joint_action_dim if self.critic_inputs == "joint" else spec.action_dims[i]
+        return obs + actions
 
     def make_actors(self) -> StackedMLP:
         """All agents' actors as one stacked network (member i: ``o_i -> logits of a_i``)."""
         spec = self.agent_spec
         return StackedMLP(spec.obs_dims, spec.action_dims, self.net_arch, self.activation_fn)
+
+    def make_agent_models(self) -> nn.Module:
+        """Every agent model (i, j) of :attr:`model_pairs` as one stacked network, the net of agent j's actor:
+        i's view of ``o_j`` -> logits of ``a_j`` (thesis §2.3.5)."""
+        spec = self.agent_spec
+        obs, actions = (
+            [spec.obs_dims[j] for _, j in self.model_pairs],
+            [spec.action_dims[j] for _, j in self.model_pairs],
+        )
+        return StackedMLP(obs, actions, self.net_arch, self.activation_fn)
 
     def make_critics(self) -> nn.Module:
         """All agents' critics: one stacked MLP (member i: agent i's view of ``(o, a) -> Q_i``)."""
@@ -161,16 +177,7 @@ class MADDPGPolicy(BasePolicy):
         self.model_pairs: tuple[tuple[int, int], ...] = tuple(
             (i, j) for i in range(n) for j in range(n) if i != j and self.use_agent_models
         )
-        self.agent_models = (
-            StackedMLP(
-                [spec.obs_dims[j] for _, j in self.model_pairs],
-                [spec.action_dims[j] for _, j in self.model_pairs],
-                self.net_arch,
-                self.activation_fn,
-            )
-            if self.model_pairs
-            else None
-        )
+        self.agent_models = self.make_agent_models() if self.model_pairs else None
         self.model_optimizer = (
             self.optimizer_class(self.agent_models.parameters(), lr=self.model_lr, **kwargs)
             if self.agent_models is not None
@@ -199,13 +206,16 @@ class MADDPGPolicy(BasePolicy):
                 for k in range(self.act_slices[j].start, self.act_slices[j].stop)
             ]
             self.register_buffer("_model_target_index", th.tensor(flat, dtype=th.long))
-        if self.critic_inputs == "local":
-            dims = [spec.obs_dims[i] + spec.action_dims[i] for i in range(n)]
+        if self.critic_inputs != "joint":
+            # the entries of (observations, actions) each critic reads, zero-padded to the widest (the name of the
+            # buffer predates the observations mode: saved models keep loading)
+            dims = [self.critic_input_dim(i) for i in range(n)]
             index = []
             for i in range(n):
-                own = list(range(self.obs_slices[i].start, self.obs_slices[i].stop))
-                own += [spec.joint_obs_dim + k for k in range(self.act_slices[i].start, self.act_slices[i].stop)]
-                index.append(own + [spec.joint_obs_dim + spec.joint_action_dim] * (max(dims) - len(own)))
+                obs = self.obs_slices[i] if self.critic_inputs == "local" else slice(0, spec.joint_obs_dim)
+                reads = list(range(obs.start, obs.stop))
+                reads += [spec.joint_obs_dim + k for k in range(self.act_slices[i].start, self.act_slices[i].stop)]
+                index.append(reads + [spec.joint_obs_dim + spec.joint_action_dim] * (max(dims) - len(reads)))
             self.register_buffer("_local_critic_index", th.tensor(index, dtype=th.long))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -303,6 +313,11 @@ class MADDPGPolicy(BasePolicy):
         """For every agent model (i, j): agent j's observation in agent i's view -> ``(pairs, ..., obs_max)``."""
         return _gather_last(obs_views.index_select(0, self._model_view), self._model_obs_index)
 
+    def model_next_logits(self, obs_views: th.Tensor, next_obs_views: th.Tensor) -> th.Tensor:
+        """Every agent model's logits at the next observations (eq 2.28): i's model of j on i's view of ``o'_j``
+        ``(pairs, ..., act_max)``; recurrent models read the episode's history first (Rec-MADDPG)."""
+        return self.agent_models(self.model_obs(next_obs_views))
+
     def model_targets(self, act_views: th.Tensor) -> th.Tensor:
         """For every agent model (i, j), agent j's action in agent i's view, concatenated ``(..., sum dims)``."""
         flat = act_views.movedim(0, -2).reshape(*act_views.shape[1:-1], -1)
@@ -336,11 +351,12 @@ class MADDPGPolicy(BasePolicy):
     # -- critic inputs ----------------------------------------------------------------------------------
     def critic_inputs_all(self, obs_views: th.Tensor, act_views: th.Tensor) -> th.Tensor:
         """Every agent's critic input from its view: ``(n, ..., joint_obs)``, ``(n, ..., joint_action)`` ->
-        ``(n, ..., in_max)`` (zero-padded in ``local`` mode, where the agents' inputs differ in size)."""
+        ``(n, ..., in_max)``: all of it (``joint``), or the entries the mode reads, zero-padded where the agents'
+        inputs differ in size (``observations``: the others' actions dropped; ``local``)."""
         joint = th.cat([obs_views, act_views], dim=-1)
-        if self.critic_inputs == "local":
-            return _gather_last(joint, self._local_critic_index)
-        return joint
+        if self.critic_inputs == "joint":
+            return joint
+        return _gather_last(joint, self._local_critic_index)
 
     def critic_values(self, critic_inputs: th.Tensor) -> th.Tensor:
         """Every agent's ``Q_i`` of its inputs ``(n, ..., in_max)`` (:meth:`critic_inputs_all`) -> ``(n, ..., 1)``."""

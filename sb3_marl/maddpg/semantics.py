@@ -13,7 +13,7 @@ numbers. Rec-MADDPG adds its items in :mod:`sb3_marl.rec_maddpg.semantics`.
   (the text: transitions uniformly).
 - ``first_model_only``: :meth:`~ThesisSemantics.model_pairs`, only the first modelled agent of every agent learns
   (a bug of the code, kept).
-- ``model_window_episodes``: :meth:`~ThesisSemantics.sample_model_batches`, the agent models' recent window counts
+- ``model_window_episodes``: :meth:`~ThesisSemantics.sample_model_round`, the agent models' recent window counts
   episodes, and an episode of it is drawn uniformly, then a step.
 - ``model_temperature_one``: :meth:`~ThesisSemantics.model_temperature`, the agent-model density at temperature 1
   (the text: the exploration temperature).
@@ -40,7 +40,6 @@ from sb3_marl.common.buffers import (
     MultiAgentReplayBuffer,
     MultiAgentSamples,
     NoiseDraws,
-    join_batches,
 )
 from sb3_marl.common.observation_model import ActionSimplices, WholeActionSimplex
 from sb3_marl.common.thesis_code_items import canonical, select_items
@@ -133,30 +132,16 @@ class ThesisSemantics:
             firsts.setdefault(i, j)
         return list(firsts.items())
 
-    def sample_model_batch(self, buffer: MultiAgentReplayBuffer, batch_size: int, window: int) -> MultiAgentSamples:
-        """``model_window_episodes``: an agent-model batch (Algorithm 4). The text: uniform over the last ``window``
-        stored transitions. The code: an episode of the last ``window`` episodes uniformly, then one of its steps."""
-        if "model_window_episodes" in self.items:
-            return buffer.sample_recent_episode_steps(batch_size, window)
-        return buffer.sample_recent(batch_size, window)
-
-    def sample_model_batches(
-        self, buffer: MultiAgentReplayBuffer, n_batches: int, batch_size: int, window: int
-    ) -> list[MultiAgentSamples]:
-        """``model_window_episodes``: the ``n_batches`` agent-model batches of a round (Algorithm 4), drawn at once
-        before its first step (the same draws as :meth:`sample_model_batch` before each step: the steps themselves
-        draw nothing)."""
-        if "model_window_episodes" not in self.items:
-            return buffer.sample_recent_batches(n_batches, batch_size, window)
-        return [self.sample_model_batch(buffer, batch_size, window) for _ in range(n_batches)]
-
     def sample_model_round(
         self, buffer: MultiAgentReplayBuffer, n_batches: int, batch_size: int, window: int
     ) -> MultiAgentSamples:
-        """:meth:`sample_model_batches` as one batch (batch k: entries ``k * batch_size`` on), the same draws."""
-        if "model_window_episodes" not in self.items:
-            return buffer.sample_recent_round(n_batches, batch_size, window)
-        return join_batches(self.sample_model_batches(buffer, n_batches, batch_size, window))
+        """``model_window_episodes``: the ``n_batches`` agent-model batches of a round (Algorithm 4), drawn at once
+        before its first step, as one batch (batch k: entries ``k * batch_size`` on; the steps themselves draw
+        nothing). The text: uniform over the last ``window`` stored transitions. The code: an episode of the last
+        ``window`` episodes uniformly, then one of its steps."""
+        if "model_window_episodes" in self.items:
+            return buffer.sample_recent_episode_steps(n_batches * batch_size, window, n_batches=n_batches)
+        return buffer.sample_recent_round(n_batches, batch_size, window)
 
     def model_temperature(self, exploration_temperature: float) -> float:
         """``model_temperature_one``: temperature of the agent-model density. The text: that of the exploration

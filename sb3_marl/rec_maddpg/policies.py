@@ -30,6 +30,8 @@ class MlpLstmPolicy(MADDPGPolicy):
 
     :param lstm_hidden_size: width of the critics' (and recurrent actors') input layer and LSTM
     :param recurrent_actor: LSTM actors instead of MLP actors (:class:`RecurrentActorPolicy`)
+    :param recurrent_agent_models: agent models that read the modelled agent's observation history through an LSTM
+        along the stored episode (trained on whole episodes, eq 2.27 at every step) instead of MLPs
     :param kwargs: :class:`~sb3_marl.maddpg.policies.MADDPGPolicy`'s (``net_arch`` gives the MLP actors' and the
         agent models' hidden layers)
     """
@@ -41,14 +43,42 @@ class MlpLstmPolicy(MADDPGPolicy):
             cls = RecurrentActorPolicy
         return super().__new__(cls)
 
-    def __init__(self, *args, lstm_hidden_size: int = 64, recurrent_actor: bool = False, **kwargs) -> None:
-        if not isinstance(recurrent_actor, bool):
-            raise ValueError(f"recurrent_actor must be True or False, got {recurrent_actor!r}")
+    def __init__(
+        self,
+        *args,
+        lstm_hidden_size: int = 64,
+        recurrent_actor: bool = False,
+        recurrent_agent_models: bool = False,
+        **kwargs,
+    ) -> None:
+        for name, value in (("recurrent_actor", recurrent_actor), ("recurrent_agent_models", recurrent_agent_models)):
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} must be True or False, got {value!r}")
         if recurrent_actor is not isinstance(self, RecurrentActorPolicy):
             raise ValueError(f"{type(self).__name__} takes recurrent_actor={isinstance(self, RecurrentActorPolicy)}")
         self.lstm_hidden_size = lstm_hidden_size
         self.recurrent_actor = recurrent_actor
+        self.recurrent_agent_models = recurrent_agent_models
         super().__init__(*args, **kwargs)
+
+    def make_agent_models(self) -> nn.Module:
+        """MLP agent models (the thesis), or with ``recurrent_agent_models`` LSTMs along i's view of ``o_j``'s history
+        (the thesis's future work: :class:`RecurrentActors` of the modelled agents' sizes, one per model)."""
+        if not self.recurrent_agent_models:
+            return super().make_agent_models()
+        spec = self.agent_spec
+        obs, actions = (
+            [spec.obs_dims[j] for _, j in self.model_pairs],
+            [spec.action_dims[j] for _, j in self.model_pairs],
+        )
+        return RecurrentActors(obs, actions, self.lstm_hidden_size)
+
+    def model_next_logits(self, obs_views: th.Tensor, next_obs_views: th.Tensor) -> th.Tensor:
+        """Recurrent agent models: the state after i's view of ``o_j,1..t`` along the stored episode, then one step on
+        ``o'_j,t`` (the next action ``a'_j,t+1`` of eq 3.3), for every t; the MLP models' otherwise."""
+        if not self.recurrent_agent_models:
+            return super().model_next_logits(obs_views, next_obs_views)
+        return self.agent_models.next_step_logits(self.model_obs(obs_views), self.model_obs(next_obs_views))
 
     def make_critics(self) -> nn.ModuleList:
         # critic_inputs_all pads the agents' inputs to the largest: each critic reads that width (zeros beyond
@@ -67,6 +97,7 @@ class MlpLstmPolicy(MADDPGPolicy):
         data = super()._get_constructor_parameters()
         data["lstm_hidden_size"] = self.lstm_hidden_size
         data["recurrent_actor"] = self.recurrent_actor
+        data["recurrent_agent_models"] = self.recurrent_agent_models
         return data
 
 

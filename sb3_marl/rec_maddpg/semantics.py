@@ -28,13 +28,18 @@ class RecThesisSemantics(ThesisSemantics):
     recurrent: ClassVar[bool] = True
 
     def check_policy_kwargs(self, policy_kwargs: dict[str, Any] | None) -> None:
-        """Recurrent actors (the thesis's future work, §5) run with any selection but the whole thesis code
-        (``thesis_code_compat=True``), which has none: a ValueError says so."""
-        if (policy_kwargs or {}).get("recurrent_actor") and self.items == frozenset(algorithm_items(recurrent=True)):
-            raise ValueError(
-                "recurrent_actor=True cannot run with thesis_code_compat=True: the thesis code has no recurrent actors "
-                "(a list of its items can)"
-            )
+        """Recurrent actors and recurrent agent models (the thesis's future work, §5) run with any selection but the
+        whole thesis code (``thesis_code_compat=True``), which has neither: a ValueError says so."""
+        whole_code = self.items == frozenset(algorithm_items(recurrent=True))
+        for key, what in (
+            ("recurrent_actor", "recurrent actors"),
+            ("recurrent_agent_models", "recurrent agent models"),
+        ):
+            if (policy_kwargs or {}).get(key) and whole_code:
+                raise ValueError(
+                    f"{key}=True cannot run with thesis_code_compat=True: the thesis code has no {what} (a list of its "
+                    "items can)"
+                )
 
     def sample_episodes(self, buffer: MultiAgentReplayBuffer, batch_size: int) -> MultiAgentSamples:
         """``loss_padding``: the batch of an update (eq 3.2), whole episodes uniformly with a mask, zero-padded to

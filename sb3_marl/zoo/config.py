@@ -41,7 +41,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
 #: every name ``--algo`` accepts
 ALGO_NAMES = (*ALGOS, *VARIANTS)
 #: policy_kwargs only Rec-MADDPG's policy takes
-RECURRENT_POLICY_KWARGS = ("lstm_hidden_size", "recurrent_actor")
+RECURRENT_POLICY_KWARGS = ("lstm_hidden_size", "recurrent_actor", "recurrent_agent_models")
 
 #: constructor arguments the command line sets itself
 CLI_OWNED = ("policy", "env", "_init_setup_model", "tensorboard_log", "verbose", "seed", "device")

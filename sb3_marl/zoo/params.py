@@ -63,6 +63,7 @@ POLICY_KWARGS: dict[str, tuple[type, ...]] = {
     "box_noise_std": (int, float),
     "lstm_hidden_size": (int,),
     "recurrent_actor": (bool,),
+    "recurrent_agent_models": (bool,),
 }
 #: the activation functions ``policy_kwargs`` may name (``nn.<name>``)
 ACTIVATION_NAMES = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU")

@@ -23,7 +23,7 @@ import numpy as np
 
 from sb3_marl.zoo.common import task_folder_name
 from sb3_marl.zoo.stats import bootstrap_ci, welch_t_test
-from sb3_marl.zoo.sweep import RESULTS_FILE
+from sb3_marl.zoo.sweep import COMBINED, RESULTS_FILE
 
 CURVE_RESAMPLES = 2000  # per evaluation step of the learning curves' bands
 
@@ -52,6 +52,14 @@ def load_runs(sweep_dir: str) -> list[dict[str, Any]]:
                     continue
                 success = data["successes"].mean(axis=1)
                 returns = data["results"].mean(axis=1)
+                teams = {}  # mixed and competitive tasks: each team's mean final return over its agents
+                if "agent_results" in data.files and "agent_teams" in data.files:
+                    final = data["agent_results"][-1]  # (episodes, agents)
+                    names = [str(t) for t in data["agent_teams"]]
+                    teams = {
+                        t: float(final[:, [k for k, n in enumerate(names) if n == t]].mean())
+                        for t in dict.fromkeys(names)
+                    }
                 runs.append(
                     {
                         **row,
@@ -63,6 +71,7 @@ def load_runs(sweep_dir: str) -> list[dict[str, Any]]:
                         "final_return": float(returns[-1]),
                         "last10_success": float(success[-10:].mean()),
                         "last10_return": float(returns[-10:].mean()),
+                        "team_final_returns": teams,
                     }
                 )
     return runs
@@ -80,6 +89,11 @@ def summarize(runs: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]
         for metric in ("final_success", "final_return", "last10_success", "last10_return"):
             mean, low, high = bootstrap_ci([m[metric] for m in members], seed=seed)
             row.update({metric: mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
+        for team in members[0].get("team_final_returns") or {}:  # each team's own return (general-sum tasks)
+            values = [m["team_final_returns"][team] for m in members if team in (m.get("team_final_returns") or {})]
+            mean, low, high = bootstrap_ci(values, seed=seed)
+            metric = f"final_return_team_{team}"
+            row.update({metric: mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
         # Welch's t-test against every other algorithm of the same cell
         for (t2, k2, l2, other), others in groups.items():
             if (t2, k2, l2) == (task, kind, level) and other != algo:
@@ -88,6 +102,13 @@ def summarize(runs: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]
                     row[f"p_{metric}_vs_{other}"] = p
         rows.append(row)
     return rows
+
+
+def kind_words(kind: str) -> str:
+    """A cell's noise kind in words: ``obs sigma``, ``act tau``, ``obs sigma, act tau 5`` (both noises)."""
+    if kind.startswith(COMBINED):
+        return f"obs sigma, act tau {kind.removeprefix(COMBINED)}"
+    return {"obs": "obs sigma", "act": "act tau"}.get(kind, kind)
 
 
 def _p_against_baseline(row: dict[str, Any], metric: str) -> float:
@@ -124,6 +145,7 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
         "same cell (on maddpg's row: against the cell's other algorithm, where it has one; -: none, one seed on a "
         "side, or both samples constant).",
         "",
+        "Noise kind obs+act<tau>: both noises at once, the level is the obs sigma and the tau is fixed in the kind. "
         "Final success and final return are those of each run's last evaluation; last-10 success is the mean success "
         "rate of each run's last 10 evaluations (steadier than one evaluation of 50 episodes), then the mean over "
         "seeds.",
@@ -144,6 +166,28 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str) -> None:
                 f"{_fmt(r, 'final_success')} | {_fmt(r, 'final_return')} | {_fmt(r, 'last10_success')} | "
                 f"{_fmt_p(p_s)} | {_fmt_p(p_r)} |"
             )
+        team_metrics = sorted(
+            {
+                k
+                for r in rows
+                if r["task"] == task
+                for k in r
+                if k.startswith("final_return_team_") and not k.endswith(("_ci_low", "_ci_high"))
+            }
+        )
+        if team_metrics:
+            lines += [
+                "",
+                f"Each team's final return on {task} (mean over its agents' own returns, then over seeds):",
+                "",
+                "| noise | level | algo | "
+                + " | ".join(m.removeprefix("final_return_team_") for m in team_metrics)
+                + " |",
+                "|---|---|---|" + "---|" * len(team_metrics),
+            ]
+            for r in (r for r in rows if r["task"] == task):
+                cells = " | ".join(_fmt(r, m) if m in r else "-" for m in team_metrics)
+                lines.append(f"| {r['noise_kind']} | {r['noise_level']:g} | {r['algo']} | {cells} |")
         untrained = [r for r in rows if r["task"] == task and r["untrained_seeds"]]
         for r in untrained:
             lines.append(
@@ -199,7 +243,7 @@ def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_di
                     members = [r for r in cells if r["algo"] == algo and r["noise_level"] == level]
                     steps, curves = aligned_curves(members)
                     bands = np.array([bootstrap_ci(c, n_resamples=CURVE_RESAMPLES)[1:] for c in curves.T])
-                    label = "no noise" if level == 0 else f"{kind} {level:g}"
+                    label = "no noise" if level == 0 else f"{kind_words(kind)} {level:g}"
                     ax.plot(steps, curves.mean(axis=0), label=label)
                     ax.fill_between(steps, bands[:, 0], bands[:, 1], alpha=0.2)
                 ax.set_title(f"{algo} on {task}")
@@ -228,7 +272,7 @@ def write_figures(runs: list[dict[str, Any]], rows: list[dict[str, Any]], out_di
                         ]
                     )
                     ax.errorbar(levels, means, yerr=np.maximum(err, 0), marker="o", capsize=3, label=algo)
-                ax.set_xlabel(f"noise level ({kind})")
+                ax.set_xlabel(f"noise level ({kind_words(kind)})")
                 ax.set_ylabel(label)
                 ax.set_title(task)
                 ax.legend()

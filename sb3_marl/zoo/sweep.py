@@ -12,6 +12,10 @@ file a list of selections, ``[[tasks], [noise], [noise, algorithm]]``). Each cel
 ``-params thesis_code_compat:<selection>`` and is named ``<task>_<noise>_code-<names joined by +>_s<seed>``
 (``code-all`` for ``true``); ``sweep_results.csv`` records the selection.
 
+``--combine-noise`` (grid key ``combine_noise: true``) pairs the levels instead: a cell for every obs sigma with every
+action tau, both noises at once (the thesis's future work; named ``<task>_obs<sigma>+act<tau>_s<seed>``, its noise
+kind ``obs+act<tau>`` and its level the sigma, so that a report plots success against sigma at each tau).
+
 ``--skip-no-noise`` leaves out the no-noise cell. A ``--grid`` YAML file may hold
 ``groups:``, a list of grids run one after the other in that order (a campaign ordered by what its cells
 decide); within a grid, runs go seed by seed, so a sweep stopped part-way holds whole seeds of every cell.
@@ -46,6 +50,8 @@ from sb3_marl.zoo.common import RUN_FILE, UserError, import_gym_packages, task_f
 from sb3_marl.zoo.run_lock import describe, holder_of
 
 RESULTS_FILE = "sweep_results.csv"
+#: the noise kind of a cell with both noises: ``obs+act<tau>`` (its level the obs sigma)
+COMBINED = "obs+act"
 COLUMNS = (
     "task",
     "algo",
@@ -69,7 +75,9 @@ class Cell:
 
     task: str
     algo: str
-    noise_kind: str  # "none", "obs" (other_obs_sigma) or "act" (other_act_tau)
+    #: "none", "obs" (other_obs_sigma), "act" (other_act_tau) or "obs+act<tau>" (both: the sigma is the level, the
+    #: tau fixed in the kind, so that a report plots success against sigma at each tau)
+    noise_kind: str
     noise_level: float
     seed: int
     #: the selection of the thesis code's items the run gets as ``thesis_code_compat``; None: the grid's default
@@ -84,6 +92,8 @@ class Cell:
     @property
     def name(self) -> str:
         noise = "none" if self.noise_kind == "none" else f"{self.noise_kind}{self.noise_level:g}"
+        if self.noise_kind.startswith(COMBINED):  # obs0.4+act5
+            noise = f"obs{self.noise_level:g}+act{self.noise_kind.removeprefix(COMBINED)}"
         code = f"_code-{self.compat_label}" if self.compat_label else ""
         return f"{task_folder_name(self.task)}_{noise}{code}_s{self.seed}"
 
@@ -96,6 +106,13 @@ class Cell:
             args += ["--other-obs-sigma", str(self.noise_level)]
         elif self.noise_kind == "act":
             args += ["--other-act-tau", str(self.noise_level)]
+        elif self.noise_kind.startswith(COMBINED):
+            args += [
+                "--other-obs-sigma",
+                str(self.noise_level),
+                "--other-act-tau",
+                self.noise_kind.removeprefix(COMBINED),
+            ]
         if self.code_items is not None:
             value = yaml.safe_dump(self.code_items, default_flow_style=True).strip().removesuffix("\n...")
             args += ["-params", f"thesis_code_compat:{value}"]
@@ -119,12 +136,16 @@ def grid(
     taus: list[float],
     no_noise: bool = True,
     compat: list[Any] | None = None,
+    combine: bool = False,
 ) -> list[Cell]:
     """The union of a no-noise cell (unless ``no_noise`` is False), the obs-noise levels and the action-noise
-    levels, per task, algo, selection of the thesis code's items (``compat``; none: the default) and seed, seed by
-    seed (all cells of seed 0 first)."""
+    levels (with ``combine``: every pair of them, both noises at once), per task, algo, selection of the thesis
+    code's items (``compat``; none: the default) and seed, seed by seed (all cells of seed 0 first)."""
     noises = [("none", 0.0)] if no_noise else []
-    noises += [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
+    if combine:
+        noises += [(f"{COMBINED}{t:g}", s) for t in taus for s in sigmas if s > 0]
+    else:
+        noises += [("obs", s) for s in sigmas if s > 0] + [("act", t) for t in taus]
     return [
         Cell(t, a, kind, level, s, code_items=c)
         for s in seeds
@@ -247,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="selections of the thesis code's items, separated by ';' (e.g. 'tasks;noise,algorithm;true')",
     )
+    parser.add_argument(
+        "--combine-noise",
+        action="store_true",
+        help="both noises at once: a cell for every pair of --other-obs-sigma and --other-act-tau levels (instead "
+        "of one kind at a time)",
+    )
     parser.add_argument("--skip-no-noise", action="store_true", help="leave out the no-noise cell")
     parser.add_argument("-f", "--log-folder", default=os.path.join("logs", "sweep"))
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
@@ -317,13 +344,15 @@ GRID_KEYS = (
     "other_obs_sigma",
     "other_act_tau",
     "thesis_code_compat",
+    "combine_noise",
     "skip_no_noise",
 )
 
 
 def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]:
     """A YAML grid: ``tasks``, ``algos``, ``seeds`` or ``n_seeds``, ``other_obs_sigma``, ``other_act_tau`` (lists),
-    ``thesis_code_compat`` (a list of selections: each ``true`` or a list of names), ``skip_no_noise`` (bool) and
+    ``thesis_code_compat`` (a list of selections: each ``true`` or a list of names), ``combine_noise`` and
+    ``skip_no_noise`` (bools) and
     ``zoo_args`` (a list of zoo flags passed to every run); or ``groups``, a list of
     such grids (without ``zoo_args``) run in their order, beside a top-level ``zoo_args``."""
     try:
@@ -340,7 +369,7 @@ def grid_from_file(path: str, parser: argparse.ArgumentParser) -> dict[str, Any]
         return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
 
     def normalised(grid_data: dict[str, Any]) -> dict[str, Any]:
-        kept = ("n_seeds", "zoo_args", "skip_no_noise", "thesis_code_compat")
+        kept = ("n_seeds", "zoo_args", "skip_no_noise", "thesis_code_compat", "combine_noise")
         return {k: (v if k in kept else as_text(v)) for k, v in grid_data.items()}
 
     if isinstance(data, dict) and "groups" in data:
@@ -380,7 +409,20 @@ def cells_of(spec: argparse.Namespace, parser: argparse.ArgumentParser, gym_pack
     if not isinstance(spec.skip_no_noise, bool):
         parser.error(f"skip_no_noise must be true or false, got {spec.skip_no_noise!r}")
     compat = compat_selections(spec.thesis_code_compat, algos, parser)
-    return grid(tasks, algos, seed_list, sigmas, taus, no_noise=not spec.skip_no_noise, compat=compat)
+    if not isinstance(spec.combine_noise, bool):
+        parser.error(f"combine_noise must be true or false, got {spec.combine_noise!r}")
+    if spec.combine_noise and not (any(s > 0 for s in sigmas) and taus):
+        parser.error("--combine-noise pairs every --other-obs-sigma level with every --other-act-tau level: give both")
+    return grid(
+        tasks,
+        algos,
+        seed_list,
+        sigmas,
+        taus,
+        no_noise=not spec.skip_no_noise,
+        compat=compat,
+        combine=spec.combine_noise,
+    )
 
 
 def compat_selections(value: Any, algos: list[str], parser: argparse.ArgumentParser) -> list[Any] | None:
