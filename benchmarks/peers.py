@@ -6,7 +6,8 @@
 
 ``ours`` trains :class:`sb3_marl.MADDPG` in this Python. ``agilerl`` trains AgileRL's MADDPG: with ``--install`` it
 first creates the venv ``--venv`` (default ``benchmarks/.peers_venv``) with ``python -m venv --system-site-packages``
-and installs ``agilerl==2.58.0`` into it with this Python's torch as a pip constraint (``torch==2.13.0`` here), so
+and this Python's own site-packages after the venv's (a venv's packages, sb3_marl and SB3 among them, which
+``--system-site-packages`` of a venv would not reach; :func:`make_venv`), and installs ``agilerl==2.58.0`` into it with this Python's torch as a pip constraint (``torch==2.13.0`` here), so
 that pip never replaces torch (a CUDA build); then it runs itself again in that venv. Without ``--install`` it runs
 where AgileRL can be imported: the venv named by ``--venv``, else this Python, else the default venv if it exists.
 ``both`` runs the two, each in a new process, one after the other, merges their rows into
@@ -63,6 +64,7 @@ import json
 import math
 import os
 import random
+import site
 import subprocess
 import sys
 import tempfile
@@ -469,8 +471,21 @@ def agilerl_importable(python: str = sys.executable) -> bool:
     return subprocess.run(check, capture_output=True, check=False).returncode == 0
 
 
-def install_agilerl(venv: str) -> str:
-    """Create ``venv`` (with this Python's site packages) and install AgileRL into it, this Python's torch pinned.
+#: the .pth file that gives AgileRL's venv this Python's packages
+OUTER_PTH = "peers-outer-site.pth"
+
+
+def this_pythons_site_dirs() -> list[str]:
+    """The site-packages folders of this Python: a venv's own ones come first (``venv --system-site-packages`` of
+    a venv reaches the base interpreter's, not them: sb3_marl and SB3 installed into a venv would be missing)."""
+    dirs = [*site.getsitepackages(), site.getusersitepackages()]
+    return [d for d in dict.fromkeys(dirs) if os.path.isdir(d)]
+
+
+def make_venv(venv: str) -> str:
+    """``venv`` with the base interpreter's site packages and, after its own packages, this Python's (a ``.pth``
+    file of ``site.addsitedir`` lines: their own ``.pth`` files, editable installs included, are read too), so that
+    the AgileRL side imports what this side does (stable_baselines3, sb3_marl) with AgileRL's pins before them.
 
     :return: the venv's Python
     """
@@ -478,6 +493,21 @@ def install_agilerl(venv: str) -> str:
     if not os.path.exists(python):
         print(f"creating {venv}", flush=True)
         subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", venv], check=True)
+    own = subprocess.run(
+        [python, "-c", "import site; print(site.getsitepackages()[0])"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    lines = [f"import site; site.addsitedir({d!r})" for d in this_pythons_site_dirs() if d != own]
+    with open(os.path.join(own, OUTER_PTH), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return python
+
+
+def install_agilerl(venv: str) -> str:
+    """Create ``venv`` (with this Python's site packages) and install AgileRL into it, this Python's torch pinned.
+
+    :return: the venv's Python
+    """
+    python = make_venv(venv)
     have = subprocess.run(
         [python, "-c", "from importlib.metadata import version; print(version('agilerl'))"],
         capture_output=True,

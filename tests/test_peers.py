@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -136,3 +137,36 @@ def test_agilerl_side_runs_where_agilerl_is_installed(tmp_path):
     result = peers.run_agilerl(steps=1200, seed=0, n_envs=4, eval_episodes=1, learning_starts=1100)
     assert result["library"] == "agilerl" and result["env_steps"] == 1200 and result["update_rounds"] == 2
     assert np.isfinite(result["final_greedy_return"]) and result["torch_threads"] == 1
+
+
+@pytest.mark.slow
+def test_agilerl_s_venv_made_from_a_venv_imports_that_venv_s_packages(tmp_path):
+    """The user's case: the benchmark started from a venv (the README's install into one). ``venv
+    --system-site-packages`` of it reaches the base interpreter's packages, not the venv's own; ``make_venv`` adds
+    them after AgileRL's venv's own (its pins first). A probe module installed into the outer venv only stands for
+    sb3_marl and SB3 there."""
+    outer = tmp_path / "outer"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(outer)], check=True, timeout=120)
+    outer_python = str(outer / "bin" / "python")
+    outer_site = subprocess.run(
+        [outer_python, "-c", "import site; print(site.getsitepackages()[0])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    with open(os.path.join(outer_site, "peers_probe_module.py"), "w") as f:
+        f.write("WHERE = 'the outer venv'\n")
+    benchmarks = os.path.dirname(peers.__file__)
+    inner = str(tmp_path / "inner")
+    make = f"import sys; sys.path.insert(0, {benchmarks!r}); import peers; print(peers.make_venv({inner!r}))"
+    inner_python = (
+        subprocess.run([outer_python, "-c", make], capture_output=True, text=True, check=True, timeout=300)
+        .stdout.strip()
+        .splitlines()[-1]
+    )
+    code = "import json, sys, peers_probe_module; print(peers_probe_module.WHERE); print(json.dumps(sys.path))"
+    probe = subprocess.run([inner_python, "-c", code], capture_output=True, text=True, timeout=120)
+    assert probe.returncode == 0 and "the outer venv" in probe.stdout, probe.stderr
+    paths = json.loads(probe.stdout.splitlines()[1])
+    inner_site = [p for p in paths if p.startswith(str(tmp_path / "inner"))]
+    assert inner_site and paths.index(inner_site[0]) < paths.index(outer_site)  # AgileRL's venv's own pins first
