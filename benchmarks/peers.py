@@ -7,8 +7,9 @@
 ``ours`` trains :class:`sb3_marl.MADDPG` in this Python. ``agilerl`` trains AgileRL's MADDPG: with ``--install`` it
 first creates the venv ``--venv`` (default ``benchmarks/.peers_venv``) with ``python -m venv --system-site-packages``
 and this Python's own site-packages after the venv's (a venv's packages, sb3_marl and SB3 among them, which
-``--system-site-packages`` of a venv would not reach; :func:`make_venv`), and installs ``agilerl==2.58.0`` into it with this Python's torch as a pip constraint (``torch==2.13.0`` here), so
-that pip never replaces torch (a CUDA build); then it runs itself again in that venv. Without ``--install`` it runs
+``--system-site-packages`` of a venv would not reach; :func:`make_venv`), and installs ``agilerl==2.58.0`` into it
+with this Python's torch as a pip constraint (``torch==2.13.0`` here), so that pip never replaces torch (a CUDA
+build); then it runs itself again in that venv. Without ``--install`` it runs
 where AgileRL can be imported: the venv named by ``--venv``, else this Python, else the default venv if it exists.
 ``both`` runs the two, each in a new process, one after the other, merges their rows into
 ``benchmarks/results/peers.json`` (a row replaces the one of the same library, seed and env steps) and prints a
