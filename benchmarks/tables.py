@@ -162,7 +162,7 @@ FLOOR: list[Column] = [
 
 def floor() -> list[str]:
     records = []
-    for file, key, threads in (("throughput.json", "floor_75650a4", 1), ("throughput_2threads.json", "floor", 2)):
+    for file, key, threads in (("throughput.json", "floor_84c05a1", 1), ("throughput_2threads.json", "floor", 2)):
         data = load(file)
         meta = {"threads": threads, "commit": data["commits"][key], "machine": data["machine"]}
         records += [{**r, **meta} for r in data[key]["rows"]]
