@@ -35,6 +35,10 @@
    rounds, and ms per update round with the narrow path on and off (``NARROW_OUTPUT_MAX`` set to 0), alternated:
    MADDPG with the peer benchmark's settings (``benchmarks/peers.py``), MADDPG and Rec-MADDPG with the thesis
    settings on spread (agent models, eager).
+12. ``scaling [--agents 3,6,12] [--learn-rounds 20]``: how the cost grows with the number of agents: both
+   algorithms (``--algos maddpg,rec_maddpg``) at the thesis settings on mpe2's ``simple_spread`` with N agents on
+   the batched simulator: the FLOPs and the time of an update round, and the env steps/s of ``learn()``, with the
+   exponents of N they grow by.
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -59,6 +63,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -95,6 +100,7 @@ SECTIONS = (
     "floor",
     "threads",
     "narrow",
+    "scaling",
 )
 
 
@@ -995,6 +1001,99 @@ def bench_narrow(args: argparse.Namespace) -> dict[str, Any]:
     return {"threads": args.threads, "repeats": repeats, "layers": layer_rows, "rounds": round_rows}
 
 
+# -- 12. how the cost grows with the number of agents (issue 55) ---------------------------------------------------
+def scaling_exponent(ns: list[int], values: list[float]) -> float:
+    """The least-squares slope of ``log(value)`` against ``log(N)``: ``value ~ N ** slope``."""
+    return float(np.polyfit(np.log(ns), np.log(values), 1)[0])
+
+
+def bench_scaling(args: argparse.Namespace) -> dict[str, Any]:
+    """Both algorithms at the thesis settings (the ``spread`` entry of the zoo's YAML, agent models on) on mpe2's
+    ``simple_spread`` with ``N`` agents (and ``N`` landmarks), on the batched simulator: the matrix-product FLOPs
+    of one update round, its median time, and the env steps/s of ``learn()`` over ``--learn-rounds`` update
+    rounds after ``learning_starts`` (collection, storage and updates; no evaluation). The agent-model rounds are
+    compiled, as in the zoo's long runs."""
+    import torch as th
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sb3_marl.common.utils import flush_denormals, keep_freed_memory
+    from sb3_marl.envs import make_vec_env
+    from sb3_marl.envs.registry import mpe2_task
+    from sb3_marl.zoo.config import ALGOS
+
+    th.set_num_threads(args.threads)
+    flush_denormals()
+    keep_freed_memory()
+    task = mpe2_task("simple_spread")
+    ns = [int(n) for n in args.agents.split(",")]
+    print(f"{task}, {args.threads} thread(s)")
+    print("| algo | N | critic input | GFLOP a round | round (ms) | learn() env steps/s |")
+    print("|---|---:|---:|---:|---:|---:|")
+    rows = []
+    for algo in args.algos.split(","):
+        for n in ns:
+            policy, n_envs, hp = thesis_settings(algo, "spread", agent_models=True)
+            env = make_vec_env(task, n_envs=n_envs, seed=0, N=n)
+            model = ALGOS[algo](policy, env, seed=0, device=args.device, compile_agent_models=True, **hp)
+            with warnings.catch_warnings():  # "no update will be made": this fills the buffer only
+                warnings.simplefilter("ignore", UserWarning)
+                model.learn(model.learning_starts)
+            model.train(1, model.batch_size)  # warm-up (the agent-model rounds compile here)
+            with FlopCounterMode(display=False) as counter:
+                model.train(1, model.batch_size)
+            med = alternated_medians(
+                {n: model}, {"round": lambda m: m.train(1, m.batch_size)}, args.repeats, args.device
+            )
+            steps = args.learn_rounds * model.train_freq.frequency
+            start = time.perf_counter()
+            model.learn(steps, reset_num_timesteps=False)
+            rate = steps / (time.perf_counter() - start)
+            row = {
+                "algo": algo,
+                "n_agents": n,
+                "critic_input": int(model.policy.critic_input_dim(0)),
+                "gflop_per_round": counter.get_total_flops() / 1e9,
+                "round_ms": med[(n, "round")],
+                "learn_steps_per_s": rate,
+            }
+            rows.append(row)
+            print(
+                f"| {algo} | {n} | {row['critic_input']} | {row['gflop_per_round']:.3f} | {row['round_ms']:.1f} | "
+                f"{rate:,.0f} |",
+                flush=True,
+            )
+            env.close()
+        algo_rows = [r for r in rows if r["algo"] == algo]
+        for key in ("gflop_per_round", "round_ms"):
+            slope = scaling_exponent([r["n_agents"] for r in algo_rows], [r[key] for r in algo_rows])
+            print(f"{algo}: {key} ~ N^{slope:.2f}")
+    exponents = {
+        algo: {
+            key: scaling_exponent(
+                [r["n_agents"] for r in rows if r["algo"] == algo], [r[key] for r in rows if r["algo"] == algo]
+            )
+            for key in ("gflop_per_round", "round_ms", "learn_steps_per_s")
+        }
+        for algo in args.algos.split(",")
+    }
+    note = (
+        f"{task} (N agents, N landmarks) on the batched simulator; thesis settings of the zoo's spread entry, agent "
+        "models on and compiled; FLOPs of one round by torch.utils.flop_counter; round: median of --repeats; learn: "
+        "env steps/s of learn() over --learn-rounds rounds after learning_starts, no evaluation; exponents: "
+        "least-squares slopes of log(value) against log(N)"
+    )
+    return {
+        "task": task,
+        "threads": args.threads,
+        "device": args.device,
+        "repeats": args.repeats,
+        "learn_rounds": args.learn_rounds,
+        "note": note,
+        "rows": rows,
+        "exponents": exponents,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=[*SECTIONS, "all", "_run", "_denormals"])
@@ -1009,6 +1108,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default=",".join(TASKS), help="tasks of compile and recurrent-actor")
     parser.add_argument("--agent-models", default="off,on", help="agent models in the timed runs (off, on)")
     parser.add_argument("--repeats", type=int, default=10, help="update rounds per timing")
+    parser.add_argument("--agents", default="3,6,12", help="scaling: the numbers of agents N of simple_spread")
+    parser.add_argument("--learn-rounds", type=int, default=20, help="scaling: update rounds of the timed learn()")
     parser.add_argument("--naive-ref", default=NAIVE_REF, help="git commit of the naive (per-agent) networks")
     parser.add_argument("--results", default=RESULT_FILE, help="JSON file the sections are written to")
     parser.add_argument(
@@ -1052,6 +1153,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["floor"] = bench_floor
     sections["threads"] = bench_threads
     sections["narrow"] = bench_narrow
+    sections["scaling"] = bench_scaling
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")

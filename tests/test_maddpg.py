@@ -27,7 +27,7 @@ from sb3_marl.common.distributions import (
     softmax_split,
 )
 from sb3_marl.common.observation_model import ActionSimplices, OtherAgentsObservationModel, WholeActionSimplex
-from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env
+from sb3_marl.envs import MultiAgentEnv, make_parallel_env, make_vec_env, mpe2_task
 from sb3_marl.maddpg import MlpPolicy
 
 SMALL = dict(batch_size=32, learning_starts=100, buffer_size=5000, model_batch_size=16, model_gradient_steps=2)
@@ -340,6 +340,35 @@ def test_observation_noise_statistics_and_views():
     np.testing.assert_array_equal(buf.transitions(idx, step).obs.numpy(), views.obs.numpy())
     shared = model.obs_slices[2]  # agent 2's obs as seen by agents 0 and 1
     assert not np.allclose(views.obs[0][:, shared].numpy(), views.obs[1][:, shared].numpy())
+
+
+@pytest.mark.parametrize(("task", "kwargs"), [("speaker_listener", {}), (mpe2_task("simple_spread"), {"N": 4})])
+def test_observation_pickers_against_a_plain_loop(task, kwargs):
+    # own_obs, all_views_obs and model_obs copy slices of the views; every view different (as under noise), the
+    # agents' observation sizes different on speaker_listener (3 and 11), so that a wrong view, slice or padding shows
+    model = MADDPG("MlpPolicy", make_vec_env(task, n_envs=1, **kwargs), use_agent_models=True, seed=0)
+    policy, spec = model.policy, model.agent_spec
+    n, obs_max = spec.n_agents, max(spec.obs_dims)
+    views = th.randn(n, 5, spec.joint_obs_dim)
+    slices = spec.obs_slices()
+
+    def padded(x: th.Tensor) -> th.Tensor:
+        out = th.zeros(*x.shape[:-1], obs_max)
+        out[..., : x.shape[-1]] = x
+        return out
+
+    own = policy.own_obs(views)
+    every = policy.all_views_obs(views)
+    assert own.shape == (n, 5, obs_max) and every.shape == (n, n, 5, obs_max)
+    for j in range(n):
+        assert th.equal(own[j], padded(views[j][:, slices[j]]))
+        for i in range(n):
+            assert th.equal(every[j, i], padded(views[i][:, slices[j]]))  # agent j's observation in i's view
+    pairs = policy.model_pairs
+    assert len(pairs) == n * (n - 1)
+    picked = policy.model_obs(views)
+    for k, (i, j) in enumerate(pairs):
+        assert th.equal(picked[k], padded(views[i][:, slices[j]]))
 
 
 def test_thesis_code_compat_redraws_noise_and_keeps_next_obs_exact():

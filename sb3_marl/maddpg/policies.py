@@ -185,9 +185,11 @@ class MADDPGPolicy(BasePolicy):
         )
         # Index tables of the batched paths: which joint-vector entries feed which stacked member.
         obs_max, act_max = max(spec.obs_dims), max(spec.action_dims)
+        self._obs_max = obs_max
         self.all_simplex = all(kind != BOX for kind in spec.action_kinds)
         self.action_layout = SegmentedSimplex(spec.action_splits, act_max)
         self.register_buffer("_own_index", th.arange(n))
+        # (the observation index tables are no longer read, see own_obs; they stay buffers so that saved models load)
         self.register_buffer("_own_obs_index", _slice_index(self.obs_slices, obs_max, spec.joint_obs_dim))
         self.register_buffer("_own_act_mask", _slice_mask(self.act_slices, spec.joint_action_dim))
         self.register_buffer("_logit_valid", _valid_mask(spec.action_dims, act_max))
@@ -296,22 +298,28 @@ class MADDPGPolicy(BasePolicy):
         logits[self._model_agent, self._model_view] = model_logits
         return logits
 
+    # The observation pickers copy slices (each agent's entries are one slice of the joint vector) rather than
+    # gather by an index table: a gather along the last dimension is several times slower on the CPU, and the
+    # whole round's time at 12 agents.
     def own_obs(self, obs_views: th.Tensor) -> th.Tensor:
         """Each agent's own observation from its view ``(n, ..., joint_obs)`` -> ``(n, ..., obs_max)`` (zero-padded),
         the actors' stacked input."""
-        return _gather_last(obs_views, self._own_obs_index)
+        return th.stack([self._padded(obs_views[i, ..., sl]) for i, sl in enumerate(self.obs_slices)])
 
     def all_views_obs(self, obs_views: th.Tensor) -> th.Tensor:
         """Agent j's observation in every agent i's view: ``(n_i, ..., joint_obs)`` -> ``(n_j, n_i, ..., obs_max)``
         (the stacked input of the target actors for every view)."""
-        padded = th.cat([obs_views, obs_views.new_zeros((*obs_views.shape[:-1], 1))], dim=-1)
-        n, width = self._own_obs_index.shape
-        picked = padded.index_select(-1, self._own_obs_index.reshape(-1))  # (n_i, ..., n_j * obs_max)
-        return picked.reshape(*obs_views.shape[:-1], n, width).movedim(-2, 0)
+        return th.stack([self._padded(obs_views[..., sl]) for sl in self.obs_slices])
+
+    def _padded(self, obs: th.Tensor) -> th.Tensor:
+        """One agent's observation ``(..., obs_dim)`` zero-padded to the widest ``(..., obs_max)``."""
+        return nn.functional.pad(obs, (0, self._obs_max - obs.shape[-1]))
 
     def model_obs(self, obs_views: th.Tensor) -> th.Tensor:
         """For every agent model (i, j): agent j's observation in agent i's view -> ``(pairs, ..., obs_max)``."""
-        return _gather_last(obs_views.index_select(0, self._model_view), self._model_obs_index)
+        # each pair's slice alone: selecting the pairs' whole views first copies (pairs, ..., joint_obs), n times as
+        # much (most of a round's time from about 6 agents)
+        return th.stack([self._padded(obs_views[i, ..., self.obs_slices[j]]) for i, j in self.model_pairs])
 
     def model_next_logits(self, obs_views: th.Tensor, next_obs_views: th.Tensor) -> th.Tensor:
         """Every agent model's logits at the next observations (eq 2.28): i's model of j on i's view of ``o'_j``
