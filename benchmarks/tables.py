@@ -562,11 +562,56 @@ def n_envs_curves() -> list[str]:
     ]
 
 
+# -- how the cost grows with the number of agents --------------------------------------------------------------------
+def scaling() -> list[str]:
+    data = load("throughput.json")
+    section, before = data["scaling"], data["scaling_2dc2c58"]
+    round_before = {(r["algo"], r["n_agents"]): r["round_ms"] for r in before["rows"]}
+    columns: list[Column] = [
+        ("algorithm", algo, None),
+        ("N", "n_agents", "d"),
+        ("critic input", "critic_input", "d"),
+        ("GFLOP a round", "gflop_per_round", ".3f"),
+        ("round (ms)", "round_ms", ",.1f"),
+        ("learn() env steps/s", "learn_steps_per_s", ",.0f"),
+        (
+            f"round at `{data['commits']['scaling_2dc2c58'].split('+')[0]}` (ms)",
+            lambda r: f"{round_before[(r['algo'], r['n_agents'])]:,.1f}",
+            "",
+        ),
+    ]
+    exponents = [
+        {
+            "algo": name,
+            "flops": e["gflop_per_round"],
+            "round": e["round_ms"],
+            "rate": e["learn_steps_per_s"],
+        }
+        for name, e in section["exponents"].items()
+    ]
+    exponent_columns: list[Column] = [
+        ("algorithm", algo, None),
+        ("FLOPs ~ N^", "flops", ".2f"),
+        ("round time ~ N^", "round", ".2f"),
+        ("env steps/s ~ N^", "rate", ".2f"),
+    ]
+    return [
+        *command(
+            f"python benchmarks/throughput.py scaling --algos maddpg,rec_maddpg --agents 3,6,12 "
+            f"--repeats {section['repeats']} --learn-rounds {section['learn_rounds']}"
+        ),
+        *grid(section["rows"], columns, data["commits"]["scaling"], data["machine"]),
+        "",
+        *grid(exponents, exponent_columns, False, False),
+    ]
+
+
 #: every generated table, by the name its doc marks it with
 TABLES: dict[str, Callable[[], list[str]]] = {
     "peers": peers,
     "floor": floor,
     "rec-floor": rec_floor,
+    "scaling": scaling,
     "compile": compile_gain,
     "batched-networks": batched_networks,
     "narrow-layers": narrow_layers,
