@@ -606,6 +606,41 @@ def scaling() -> list[str]:
     ]
 
 
+# -- the future-work options' first results ----------------------------------------------------------------------
+def future_work() -> list[str]:
+    data = load("future_work.json")
+    records = []
+    for result in data["options"].values():
+        for row in result["rows"]:
+            teams = sorted(k[len("final_return_") :] for k in row if k.startswith("final_return_"))
+            if teams:  # mixed tasks: each team's mean return, untrained -> last evaluation
+                score = "; ".join(
+                    f"{t}: {row[f'first_return_{t}']:.1f} -> {row[f'final_return_{t}']:.1f}" for t in teams
+                )
+            else:
+                score = f"{row['first_success']:.2f} -> {row['final_success']:.2f}"
+            records.append(
+                {
+                    "option": result["what"],
+                    "algo": row["algo"],
+                    "run": row["run"],
+                    "score": score,
+                    "steps": row["last_step"],
+                }
+            )
+    columns: list[Column] = [
+        ("option", "option", None),
+        ("algorithm", algo, None),
+        ("run", "run", None),
+        ("env steps", "steps", ",d"),
+        ("untrained -> last evaluation (success rate; mixed tasks: mean return by team)", "score", None),
+    ]
+    return [
+        *command("python benchmarks/future_work.py -f LOG_FOLDER   # the four sweeps, 2 seeds each"),
+        *grid(records, columns, data["commit"], data["machine"]),
+    ]
+
+
 #: every generated table, by the name its doc marks it with
 TABLES: dict[str, Callable[[], list[str]]] = {
     "peers": peers,
@@ -627,6 +662,7 @@ TABLES: dict[str, Callable[[], list[str]]] = {
     "memory": replay_memory,
     "checkpoint-size": checkpoint_size,
     "learning": learning,
+    "future-work": future_work,
     "n-envs": n_envs_curves,
 }
 
