@@ -193,7 +193,7 @@ def rec_floor() -> list[str]:
         ("/ floor", lambda r: f"{r['compiled_ratio']:.2f}x", ""),
     ]
     return section_table(
-        ["python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"], columns, "rec-floor_771839d"
+        ["python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"], columns, "rec-floor_5484471"
     )
 
 
