@@ -11,7 +11,8 @@ processes (``--workers``). Rerunning the command resumes unfinished seeds with t
 what an uninterrupted run computes) and skips finished ones. Each seed's evaluations go to
 ``<results dir>/<result name>_s<seed>.json``, the result name being ``learning_<algo>_<task><noise><tag>``
 (``<noise>``: ``_obs<sigma>`` and/or ``_act<tau>`` when the other agents are observed with noise, thesis §3.1; then
-``_compat`` with ``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``).
+``_compat`` with ``--thesis-code-compat``, or ``_wholevec`` with ``--whole-vector-action-noise``; ``_noact`` with
+``--no-observed-actions``: no critic reads another agent's action, the thesis's open question, §5).
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ def noise_tag(args: dict[str, Any]) -> str:
         tag += "_compat"
     if args.get("whole_vector_action_noise"):
         tag += "_wholevec"
+    if args.get("no_observed_actions"):
+        tag += "_noact"
     return tag
 
 
@@ -69,6 +72,8 @@ def zoo_command(job: dict[str, Any], run_dir: str | None) -> list[str]:
     if job.get("whole_vector_action_noise"):  # the diagnosis: the code's action-noise layout alone
         compat = ["whole_action_noise"]
     params = {"use_agent_models": job["agent_models"], "thesis_code_compat": compat}
+    if job.get("no_observed_actions"):  # no critic reads another agent's action; agent models need them: off
+        params.update(critic_inputs="observations", use_agent_models=False)
     params.update(job.get("overrides") or {})
     return [*argv, *common, "-params", *(f"{key}:{value!r}" for key, value in params.items())]
 
@@ -128,6 +133,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         other_act_tau=job.get("other_act_tau"),
         thesis_code_compat=job.get("thesis_code_compat", False),
         whole_vector_action_noise=job.get("whole_vector_action_noise", False),
+        no_observed_actions=job.get("no_observed_actions", False),
         machine=machine_line(),
         commit=code_commit(),
         run_dir=os.path.relpath(run_dir, job["results_dir"]) if run_dir else None,
@@ -176,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
         help="diagnosis: only the thesis code's action noise (one simplex per agent; thesis_code_compat:"
         "[whole_action_noise]); result names get _wholevec",
     )
+    parser.add_argument(
+        "--no-observed-actions",
+        action="store_true",
+        help="no critic reads another agent's action (critic_inputs: observations; agent models off, as they "
+        "learn from those actions); result names get _noact",
+    )
     args = parser.parse_args(argv)
     from sb3_marl.common.observation_model import validate_noise
     from sb3_marl.zoo.config import ALGO_NAMES
@@ -192,6 +204,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     if args.whole_vector_action_noise and (args.other_act_tau is None or args.thesis_code_compat):
         parser.error("--whole-vector-action-noise needs --other-act-tau and is already part of --thesis-code-compat")
+    if args.no_observed_actions and args.other_act_tau is not None:
+        parser.error(
+            f"--no-observed-actions observes no other agent's action, so --other-act-tau {args.other_act_tau:g} has "
+            "nothing to act on; leave it out (--other-obs-sigma works)"
+        )
+    if args.no_observed_actions:
+        args.no_agent_models = True
     os.makedirs(args.results_dir, exist_ok=True)
     jobs = [
         dict(
@@ -211,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             other_act_tau=args.other_act_tau,
             thesis_code_compat=args.thesis_code_compat,
             whole_vector_action_noise=args.whole_vector_action_noise,
+            no_observed_actions=args.no_observed_actions,
             results_dir=args.results_dir,
         )
         for s in seeds

@@ -458,6 +458,10 @@ def setting(run: dict[str, Any]) -> str:
         parts.append("thesis_code_compat")
     if run.get("whole_vector_action_noise"):
         parts.append("whole-vector action noise")
+    if run.get("no_observed_actions"):
+        parts.append("no observed actions (critic_inputs observations, no agent models)")
+    elif not run.get("agent_models", True):
+        parts.append("no agent models")
     parts.append(f"{run['n_envs']} env cop{'y' if run['n_envs'] == 1 else 'ies'}")
     return ", ".join(parts)
 

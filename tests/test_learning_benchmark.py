@@ -111,3 +111,20 @@ def test_the_whole_vector_action_noise_is_the_code_s_item_of_the_zoo_run(tmp_pat
         argv = learning.zoo_command(job("maddpg", str(tmp_path), whole_vector_action_noise=wholevec), None)
         params[wholevec] = parse_key_values(argv[argv.index("-params") + 1 :], "-params")["thesis_code_compat"]
     assert params == {True: ["whole_action_noise"], False: False}
+
+
+def test_no_observed_actions_is_a_zoo_run_whose_critics_read_no_other_action(tmp_path, capsys):
+    from sb3_marl.zoo.config import parse_key_values
+
+    unobserved = {**job("maddpg", str(tmp_path), no_observed_actions=True), "other_act_tau": None}
+    argv = learning.zoo_command(unobserved, None)
+    params = parse_key_values(argv[argv.index("-params") + 1 :], "-params")
+    assert params["critic_inputs"] == "observations" and params["use_agent_models"] is False
+    assert os.path.basename(learning.seed_stem(unobserved)) == "learning_maddpg_spread_noact_s3"
+    plain = learning.zoo_command(job("maddpg", str(tmp_path)), None)
+    assert "critic_inputs" not in parse_key_values(plain[plain.index("-params") + 1 :], "-params")
+    # action noise has no action to act on: one message naming both, exit 2, nothing run
+    with pytest.raises(SystemExit) as exit_info:
+        learning.main(["--no-observed-actions", "--other-act-tau", "5", "--results-dir", str(tmp_path / "r")])
+    assert exit_info.value.code == 2
+    assert "--no-observed-actions" in capsys.readouterr().err and not (tmp_path / "r").exists()
