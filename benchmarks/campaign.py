@@ -839,20 +839,31 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def semantics_label(compat: bool | str | list[str] | None) -> str:
+    """A run's semantics as the Q-error table names it: ``text``, ``code`` (all of the code's items) or
+    ``code: <names>`` (the ablation's selections, as the run recorded them)."""
+    if compat is None or compat is False:
+        return "text"
+    if compat is True:
+        return "code"
+    names = [compat] if isinstance(compat, str) else list(compat)
+    return "code: " + "+".join(names) if names else "text"
+
+
 def cmd_qerror(args: argparse.Namespace) -> int:
     """Q-value errors (the zoo's ``qerror``) of every committed run that kept its final model, on reference and
-    spread under action noise tau = 5 -> ``docs/results/thesis/qerror.csv``."""
+    spread under action noise tau = 5 (the ablation's runs too) -> ``docs/results/thesis/qerror.csv``."""
     from sb3_marl.zoo.qerror import run_qerror
 
     rows = []
-    for grid in ("qerror_text", "headline_code", "qerror_code"):
+    for grid in ("qerror_text", "headline_code", "qerror_code", "ablation"):
         for algo, name in campaign_runs(None, grid):
             run_dir = os.path.join(runs_folder(grid), algo, name)
             run = thesis_tables.load_run(run_dir)
             if run is None or not run.finished:
                 continue
             result = run_qerror(run_dir, args.episodes, args.seed)
-            semantics = "code" if (run.settings.get("hyperparams") or {}).get("thesis_code_compat") else "text"
+            semantics = semantics_label((run.settings.get("hyperparams") or {}).get("thesis_code_compat"))
             rows.append(
                 {
                     "task": result["task"],

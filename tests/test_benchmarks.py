@@ -228,6 +228,18 @@ def sweep_status(run_dir):
     return run_status(run_dir)
 
 
+def test_campaign_qerror_semantics_labels():
+    """The Q-error table keeps the ablation's selections apart from the code's whole semantics and the text's."""
+    import campaign
+
+    assert campaign.semantics_label(None) == "text"
+    assert campaign.semantics_label(False) == "text"
+    assert campaign.semantics_label(True) == "code"
+    assert campaign.semantics_label(["noise"]) == "code: noise"
+    assert campaign.semantics_label(["noise", "algorithm"]) == "code: noise+algorithm"
+    assert campaign.semantics_label("tasks") == "code: tasks"
+
+
 def test_campaign_verdicts():
     import campaign
 
