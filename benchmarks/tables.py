@@ -24,6 +24,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from learning import noise_tag
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "benchmarks", "results")
 DOCS = (os.path.join(REPO, "docs", "benchmarks.md"), os.path.join(REPO, "docs", "zoo.md"))
@@ -475,14 +477,23 @@ def first_at_least(run: dict[str, Any], level: float = 0.9) -> str:
     return "-" if hit is None else f"{hit:,}"
 
 
+def result_tag(path: str, run: dict[str, Any]) -> str:
+    """The ``--tag`` of a learning result: its file name past ``learning_<algo>_<task><noise>``, before ``_s<seed>``."""
+    stem = re.sub(r"_s[0-9]+\.json$", "", os.path.basename(path))
+    base = f"learning_{run['algo']}_{run['task']}{noise_tag(run)}"
+    return stem[len(base) :] if stem.startswith(base) else ""
+
+
 def learning_groups(pattern: str = "learning_*_s[0-9].json", exclude: str = "_nenvs") -> list[dict[str, Any]]:
-    """The seeds of ``benchmarks/learning.py``'s results by setting (files named with ``exclude`` left out: the
-    n_envs study has its own table)."""
+    """The seeds of ``benchmarks/learning.py``'s results by setting and ``--tag`` (a row is one command's seeds;
+    files named with ``exclude`` left out: the n_envs study has its own table)."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for path in sorted(glob.glob(os.path.join(RESULTS, pattern))):
         if exclude not in os.path.basename(path):
             run = load(os.path.basename(path))
-            groups.setdefault(setting(run), []).append(run)
+            tag = result_tag(path, run)
+            label = setting(run) + (f", `--tag {tag}`" if tag else "")
+            groups.setdefault(label, []).append(run)
     records = []
     for label, runs in sorted(groups.items()):
         runs.sort(key=lambda r: r["seed"])

@@ -55,3 +55,15 @@ def test_cells_of_commits_and_machines():
         tables.machine_text({"cpu": "AMD EPYC", "cores": 2, "torch": "2.13.0+cpu"})
         == "AMD EPYC, 2 cores, torch 2.13.0+cpu"
     )
+
+
+def test_a_learning_row_is_one_commands_seeds_its_tag_in_the_label():
+    run = {"algo": "maddpg", "task": "reference", "other_act_tau": 5.0, "no_observed_actions": False}
+    assert tables.result_tag("r/learning_maddpg_reference_act5_recheck_s1.json", run) == "_recheck"
+    assert tables.result_tag("r/learning_maddpg_reference_act5_s12.json", run) == ""
+    assert tables.result_tag("r/learning_maddpg_reference_noact_s0.json", run) == ""  # not its settings' name
+    labels = [g["setting"] for g in tables.learning_groups()]
+    assert len(labels) == len(set(labels))
+    rows = {g["setting"]: g for g in tables.learning_groups()}
+    recheck = rows["Rec-MADDPG, speaker_listener, 32 env copies, `--tag _recheck`"]
+    assert [r["seed"] for r in recheck["runs"]] == [0, 1]  # the old partial seed 2 has a row of its own
