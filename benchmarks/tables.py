@@ -188,15 +188,20 @@ def floor() -> list[str]:
 def rec_floor() -> list[str]:
     columns: list[Column] = [
         ("task", "task", None),
+        ("window", "window", "d"),
         ("floor (ms)", "floor_ms", ".1f"),
         ("round, eager (ms)", "round_ms", ".1f"),
         ("/ floor", lambda r: f"{r['ratio']:.2f}x", ""),
         ("round, compiled agent models (ms)", "compiled_round_ms", ".1f"),
         ("/ floor", lambda r: f"{r['compiled_ratio']:.2f}x", ""),
     ]
-    return section_table(
-        ["python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"], columns, "rec-floor_5484471"
-    )
+    data = load("throughput.json")
+    records = []
+    # one machine, three windows: 5484471, then eb3129f (the same library) twice, ten minutes apart
+    for window, key in enumerate(("rec-floor_5484471", "rec-floor_eb3129f", "rec-floor_eb3129f_second_window"), 1):
+        meta = {"window": window, "commit": data["commits"][key], "machine": data["machine"]}
+        records += [{**r, **meta} for r in data[key]["rows"]]
+    return [*command("python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"), *grid(records, columns)]
 
 
 # -- what each fast path gains -----------------------------------------------------------------------------------
