@@ -396,6 +396,26 @@ def subproc_env() -> list[str]:
     return [*command("python benchmarks/subproc_env.py"), *grid(records, columns, data["commit"], data["machine"])]
 
 
+def round_parts() -> list[str]:
+    data = load("throughput.json")
+    rows = data["round-parts"]["rows"]
+    # in the order of a round, as throughput.py's ROUND_PARTS (MADDPG's rows have no "Q own action")
+    parts = max((list(r["parts_ms"]) for r in rows), key=len)
+
+    def part_ms(part: str) -> Callable[[dict[str, Any]], str]:
+        return lambda r: f"{r['parts_ms'][part]:.1f}" if part in r["parts_ms"] else "-"
+
+    records = rows
+    columns: list[Column] = [
+        ("algo", algo, None),
+        ("task", "task", None),
+        *((f"{part} (ms)" if part == "agent models" else part, part_ms(part), "") for part in parts),
+        ("round", "round_ms", ".1f"),
+    ]
+    lines = "python benchmarks/throughput.py round-parts --algos maddpg,rec_maddpg --threads 1 --repeats 10"
+    return [*command(lines), *grid(records, columns, data["commits"]["round-parts"], data["machine"])]
+
+
 # -- whole runs ----------------------------------------------------------------------------------------------------
 def whole_runs() -> list[str]:
     records = []
@@ -666,6 +686,7 @@ TABLES: dict[str, Callable[[], list[str]]] = {
     "peers": peers,
     "floor": floor,
     "rec-floor": rec_floor,
+    "round-parts": round_parts,
     "scaling": scaling,
     "compile": compile_gain,
     "batched-networks": batched_networks,

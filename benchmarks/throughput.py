@@ -39,6 +39,11 @@
    algorithms (``--algos maddpg,rec_maddpg``) at the thesis settings on mpe2's ``simple_spread`` with N agents on
    the batched simulator: the FLOPs and the time of an update round, and the env steps/s of ``learn()``, with the
    exponents of N they grow by.
+13. ``round-parts [--algos maddpg,rec_maddpg] [--tasks ...]``: where an update round's time goes, thesis settings with
+   the agent models compiled as a long zoo run has them: each part of ``train()`` timed exclusively (the agent
+   models, the batch, the target actions, the target Q of eq 2.26 / 3.3, the critic's forward and loss, its backward
+   and Adam, the actor's forward and loss, Rec-MADDPG's Q of the own action of eq 3.6 inside it, the actor's backward
+   and Adam, the rest: Polyak and the logs), ms per round, mean over ``--repeats`` rounds after 3 warm-up rounds.
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -101,6 +106,7 @@ SECTIONS = (
     "threads",
     "narrow",
     "scaling",
+    "round-parts",
 )
 
 
@@ -579,6 +585,113 @@ def bench_rec_floor(args: argparse.Namespace) -> dict[str, Any]:
         "repeats": args.repeats,
         "batch_episodes": 256,
         "note": "medians of alternated repeats; the floor's gradients land in the critics' .grad, which train() resets",
+        "rows": rows,
+    }
+
+
+# -- 13. the parts of an update round ------------------------------------------------------------------------------
+#: the parts of ``train()`` in the order of a round (Rec-MADDPG's semantics give ``target Q`` and ``Q own action``)
+ROUND_PARTS = (
+    "agent models",
+    "batch",
+    "target actions",
+    "target Q",
+    "critic forward",
+    "critic backward + Adam",
+    "actor forward",
+    "Q own action",
+    "actor backward + Adam",
+    "rest",
+)
+
+
+class TimedSemantics:
+    """An algorithm's semantics with the recurrent critics' passes of eq 3.3 and 3.6 timed; the rest its own."""
+
+    def __init__(self, semantics: Any, timer: Timer) -> None:
+        self.semantics = semantics
+        self.timer = timer
+
+    def target_q_next(self, *args: Any) -> Any:
+        return self.timer.call("target Q", self.semantics.target_q_next, *args)
+
+    def q_own_action(self, *args: Any) -> Any:
+        return self.timer.call("Q own action", self.semantics.q_own_action, *args)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.semantics, name)
+
+
+def round_parts_algorithm(cls: type, timer: Timer) -> type:
+    """``cls`` with the parts of its update round (:data:`ROUND_PARTS`) reported to ``timer``, each exclusive of
+    the parts inside it."""
+
+    class Parts(cls):  # type: ignore[misc, valid-type]
+        def _train_agent_models(self) -> Any:
+            return timer.call("agent models", super()._train_agent_models)
+
+        def _sample_batch(self, *args: Any) -> Any:
+            return timer.call("batch", super()._sample_batch, *args)
+
+        def _target_actions(self, *args: Any) -> Any:
+            return timer.call("target actions", super()._target_actions, *args)
+
+        def critic_targets(self, *args: Any) -> Any:
+            return timer.call("target Q", super().critic_targets, *args)
+
+        def critic_loss(self, *args: Any) -> Any:
+            return timer.call("critic forward", super().critic_loss, *args)
+
+        def _critic_step(self, *args: Any) -> Any:
+            return timer.call("critic backward + Adam", super()._critic_step, *args)
+
+        def actor_loss(self, *args: Any) -> Any:
+            return timer.call("actor forward", super().actor_loss, *args)
+
+        def _actor_step(self, *args: Any) -> Any:
+            return timer.call("actor backward + Adam", super()._actor_step, *args)
+
+    Parts.__name__ = Parts.__qualname__ = cls.__name__
+    return Parts
+
+
+def bench_round_parts(args: argparse.Namespace) -> dict[str, Any]:
+    import torch as th
+
+    from sb3_marl.common.utils import keep_freed_memory
+    from sb3_marl.zoo.config import ALGOS
+
+    th.set_num_threads(args.threads)
+    keep_freed_memory()
+    rows = []
+    print("| algo | task | " + " | ".join(ROUND_PARTS) + " | round (ms) |")
+    print("|---|---|" + "---:|" * (len(ROUND_PARTS) + 1))
+    for algo in args.algos.split(","):
+        for task in args.tasks.split(","):
+            timer = Timer()
+            cls = round_parts_algorithm(ALGOS[algo], timer)
+            policy, n_envs, hp = thesis_settings(algo, task, agent_models=True)
+            hp["compile_agent_models"] = True
+            model = cls(policy, task, n_envs=n_envs, seed=0, device=args.device, **hp)
+            model.semantics = TimedSemantics(model.semantics, timer)
+            model.learn(model.learning_starts)
+            for _ in range(3):  # warm-up (the agent-model step compiles here)
+                model.train(1, model.batch_size)
+            timer.seconds.clear()
+            start = time.perf_counter()
+            for _ in range(args.repeats):
+                timer.call("rest", model.train, 1, model.batch_size)
+                synchronize(args.device)
+            round_ms = 1000 * (time.perf_counter() - start) / args.repeats
+            parts = {name: 1000 * timer.seconds[name] / args.repeats for name in ROUND_PARTS if name in timer.seconds}
+            rows.append({"algo": algo, "task": task, "parts_ms": parts, "round_ms": round_ms})
+            cells = " | ".join(f"{parts[name]:.1f}" if name in parts else "-" for name in ROUND_PARTS)
+            print(f"| {algo} | {task} | {cells} | {round_ms:.1f} |", flush=True)
+    return {
+        "threads": args.threads,
+        "device": args.device,
+        "repeats": args.repeats,
+        "note": "exclusive ms per round of each part of train(), mean over the repeats; agent models compiled",
         "rows": rows,
     }
 
@@ -1154,6 +1267,7 @@ def main(argv: list[str] | None = None) -> int:
     sections["threads"] = bench_threads
     sections["narrow"] = bench_narrow
     sections["scaling"] = bench_scaling
+    sections["round-parts"] = bench_round_parts
     for name, fn in sections.items():
         if args.what == name or (args.what == "all" and name not in NOT_IN_ALL):
             print(f"\n## {name}")

@@ -37,6 +37,37 @@ def test_timed_run_resumes_to_the_straight_run(tmp_path, algo):
     assert set(resumed["split_s"]) == set(straight["split_s"]) == parts
 
 
+@pytest.mark.parametrize("algo", ["maddpg", "rec_maddpg"])
+def test_round_parts_partition_the_round_and_leave_its_update_alike(algo):
+    import torch as th
+
+    from sb3_marl.zoo.config import ALGOS
+
+    plain_cls = ALGOS[algo]
+    policy, _, hp = throughput.thesis_settings(algo, "spread", agent_models=True)
+    hp.update(learning_starts=400, batch_size=32 if algo == "maddpg" else 4, model_batch_size=8)
+    timer = throughput.Timer()
+    timed = throughput.round_parts_algorithm(plain_cls, timer)(policy, "spread", n_envs=4, seed=3, **hp)
+    timed.semantics = throughput.TimedSemantics(timed.semantics, timer)
+    timed.learn(500)
+    plain = plain_cls(policy, "spread", n_envs=4, seed=3, **hp)  # seeds the global generators anew, as timed's did
+    plain.learn(500)
+    timer.seconds.clear()
+    th.manual_seed(7)
+    start = throughput.time.perf_counter()
+    timer.call("rest", timed.train, 2, timed.batch_size)
+    round_s = throughput.time.perf_counter() - start
+    th.manual_seed(7)
+    plain.train(2, plain.batch_size)
+    # the timed class computes the same update as the plain one
+    for a, b in zip(timed.policy.parameters(), plain.policy.parameters()):
+        assert th.equal(a, b)
+    # every part ran, none counts another's time (exclusive parts add up to the whole round)
+    parts = set(throughput.ROUND_PARTS) - ({"Q own action"} if algo == "maddpg" else set())
+    assert set(timer.seconds) == parts and all(timer.seconds[p] > 0 for p in parts)
+    assert sum(timer.seconds.values()) == pytest.approx(round_s, rel=1e-3)
+
+
 @pytest.mark.slow
 def test_timed_run_rows_replace_only_their_own_settings(tmp_path):
     results = tmp_path / "results.json"
