@@ -43,7 +43,8 @@
    the agent models compiled as a long zoo run has them: each part of ``train()`` timed exclusively (the agent
    models, the batch, the target actions, the target Q of eq 2.26 / 3.3, the critic's forward and loss, its backward
    and Adam, the actor's forward and loss, Rec-MADDPG's Q of the own action of eq 3.6 inside it, the actor's backward
-   and Adam, the rest: Polyak and the logs), ms per round, mean over ``--repeats`` rounds after 3 warm-up rounds.
+   and Adam, the rest: Polyak and the logs), ms per round, mean over ``--repeats`` rounds after 3 warm-up rounds
+   (CPU only).
 5. ``denormals --trained DIR --algo rec_maddpg``: update rounds of a trained model (the newest checkpoint in
    ``DIR``, a timed run's or the zoo's) against a new one, keeping denormal floats or flushing them (not in
    ``all``: it needs a checkpoint).
@@ -656,6 +657,9 @@ def round_parts_algorithm(cls: type, timer: Timer) -> type:
 
 
 def bench_round_parts(args: argparse.Namespace) -> dict[str, Any]:
+    if args.device != "cpu":  # a GPU's parts run asynchronously: their times would land in whichever part waits
+        print(f"round-parts times the CPU only (--device {args.device}); the updates section times GPUs", file=sys.stderr)
+        raise SystemExit(2)
     import torch as th
 
     from sb3_marl.common.utils import keep_freed_memory
