@@ -658,7 +658,9 @@ def round_parts_algorithm(cls: type, timer: Timer) -> type:
 
 def bench_round_parts(args: argparse.Namespace) -> dict[str, Any]:
     if args.device != "cpu":  # a GPU's parts run asynchronously: their times would land in whichever part waits
-        print(f"round-parts times the CPU only (--device {args.device}); the updates section times GPUs", file=sys.stderr)
+        print(
+            f"round-parts times the CPU only (--device {args.device}); the updates section times GPUs", file=sys.stderr
+        )
         raise SystemExit(2)
     import torch as th
 
