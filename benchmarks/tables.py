@@ -106,6 +106,14 @@ def grid(records: list[dict[str, Any]], columns: list[Column], commit: Any = Non
     return table([c[0] for c in columns], rows, {k for k, c in enumerate(columns) if c[2] is not None})
 
 
+def section_records(file: str, key: str, **extra: Any) -> list[dict[str, Any]]:
+    """The rows of one section of a results file of ``throughput.py``, each with the section's commit, the file's
+    machine and ``extra`` (for tables that join several sections)."""
+    data = load(file)
+    meta = {**extra, "commit": data["commits"][key], "machine": data["machine"]}
+    return [{**r, **meta} for r in data[key]["rows"]]
+
+
 def section_table(lines: list[str], columns: list[Column], key: str, file: str = "throughput.json") -> list[str]:
     """A table of one section of a results file of ``throughput.py`` (its rows, its commit, the file's machine),
     below the command ``lines``."""
@@ -165,9 +173,7 @@ FLOOR: list[Column] = [
 def floor() -> list[str]:
     records = []
     for file, key, threads in (("throughput.json", "floor_84c05a1", 1), ("throughput_2threads.json", "floor", 2)):
-        data = load(file)
-        meta = {"threads": threads, "commit": data["commits"][key], "machine": data["machine"]}
-        records += [{**r, **meta} for r in data[key]["rows"]]
+        records += section_records(file, key, threads=threads)
     columns: list[Column] = [
         ("threads", "threads", "d"),
         ("task", "task", None),
@@ -195,12 +201,10 @@ def rec_floor() -> list[str]:
         ("round, compiled agent models (ms)", "compiled_round_ms", ".1f"),
         ("/ floor", lambda r: f"{r['compiled_ratio']:.2f}x", ""),
     ]
-    data = load("throughput.json")
     records = []
     # one machine, three windows: 5484471, then eb3129f (the same library) twice, ten minutes apart
     for window, key in enumerate(("rec-floor_5484471", "rec-floor_eb3129f", "rec-floor_eb3129f_second_window"), 1):
-        meta = {"window": window, "commit": data["commits"][key], "machine": data["machine"]}
-        records += [{**r, **meta} for r in data[key]["rows"]]
+        records += section_records("throughput.json", key, window=window)
     return [*command("python benchmarks/throughput.py rec-floor --threads 1 --repeats 10"), *grid(records, columns)]
 
 
@@ -397,15 +401,13 @@ def subproc_env() -> list[str]:
 
 
 def round_parts() -> list[str]:
-    data = load("throughput.json")
-    rows = data["round-parts"]["rows"]
+    records = section_records("throughput.json", "round-parts")
     # in the order of a round, as throughput.py's ROUND_PARTS (MADDPG's rows have no "Q own action")
-    parts = max((list(r["parts_ms"]) for r in rows), key=len)
+    parts = max((list(r["parts_ms"]) for r in records), key=len)
 
     def part_ms(part: str) -> Callable[[dict[str, Any]], str]:
         return lambda r: f"{r['parts_ms'][part]:.1f}" if part in r["parts_ms"] else "-"
 
-    records = rows
     columns: list[Column] = [
         ("algo", algo, None),
         ("task", "task", None),
@@ -413,7 +415,7 @@ def round_parts() -> list[str]:
         ("round", "round_ms", ".1f"),
     ]
     lines = "python benchmarks/throughput.py round-parts --algos maddpg,rec_maddpg --threads 1 --repeats 10"
-    return [*command(lines), *grid(records, columns, data["commits"]["round-parts"], data["machine"])]
+    return [*command(lines), *grid(records, columns)]
 
 
 # -- whole runs ----------------------------------------------------------------------------------------------------

@@ -61,6 +61,7 @@ the file records the machine of its last section).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -606,54 +607,44 @@ ROUND_PARTS = (
 )
 
 
+#: the methods of ``train()`` timed, each as a part of :data:`ROUND_PARTS`: the algorithm's, then Rec-MADDPG's
+#: semantics' passes of eq 3.3 and 3.6 (MADDPG's semantics have none)
+ALGORITHM_PARTS = {
+    "_train_agent_models": "agent models",
+    "_sample_batch": "batch",
+    "_target_actions": "target actions",
+    "critic_targets": "target Q",
+    "critic_loss": "critic forward",
+    "_critic_step": "critic backward + Adam",
+    "actor_loss": "actor forward",
+    "_actor_step": "actor backward + Adam",
+}
+SEMANTICS_PARTS = {"target_q_next": "target Q", "q_own_action": "Q own action"}
+
+
 class TimedSemantics:
-    """An algorithm's semantics with the recurrent critics' passes of eq 3.3 and 3.6 timed; the rest its own."""
+    """An algorithm's semantics with the methods of :data:`SEMANTICS_PARTS` timed; the rest its own."""
 
     def __init__(self, semantics: Any, timer: Timer) -> None:
         self.semantics = semantics
         self.timer = timer
 
-    def target_q_next(self, *args: Any) -> Any:
-        return self.timer.call("target Q", self.semantics.target_q_next, *args)
-
-    def q_own_action(self, *args: Any) -> Any:
-        return self.timer.call("Q own action", self.semantics.q_own_action, *args)
-
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.semantics, name)
+        attribute = getattr(self.semantics, name)
+        part = SEMANTICS_PARTS.get(name)
+        return attribute if part is None else functools.partial(self.timer.call, part, attribute)
 
 
 def round_parts_algorithm(cls: type, timer: Timer) -> type:
-    """``cls`` with the parts of its update round (:data:`ROUND_PARTS`) reported to ``timer``, each exclusive of
-    the parts inside it."""
+    """``cls`` with the methods of :data:`ALGORITHM_PARTS` reported to ``timer``, each exclusive of the parts inside
+    it."""
 
-    class Parts(cls):  # type: ignore[misc, valid-type]
-        def _train_agent_models(self) -> Any:
-            return timer.call("agent models", super()._train_agent_models)
+    def timed(name: str, part: str) -> Any:
+        method = getattr(cls, name)
+        return lambda self, *args: timer.call(part, method, self, *args)
 
-        def _sample_batch(self, *args: Any) -> Any:
-            return timer.call("batch", super()._sample_batch, *args)
-
-        def _target_actions(self, *args: Any) -> Any:
-            return timer.call("target actions", super()._target_actions, *args)
-
-        def critic_targets(self, *args: Any) -> Any:
-            return timer.call("target Q", super().critic_targets, *args)
-
-        def critic_loss(self, *args: Any) -> Any:
-            return timer.call("critic forward", super().critic_loss, *args)
-
-        def _critic_step(self, *args: Any) -> Any:
-            return timer.call("critic backward + Adam", super()._critic_step, *args)
-
-        def actor_loss(self, *args: Any) -> Any:
-            return timer.call("actor forward", super().actor_loss, *args)
-
-        def _actor_step(self, *args: Any) -> Any:
-            return timer.call("actor backward + Adam", super()._actor_step, *args)
-
-    Parts.__name__ = Parts.__qualname__ = cls.__name__
-    return Parts
+    methods = {name: timed(name, part) for name, part in ALGORITHM_PARTS.items()}
+    return type(cls.__name__, (cls,), methods)
 
 
 def bench_round_parts(args: argparse.Namespace) -> dict[str, Any]:
